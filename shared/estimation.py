@@ -1,0 +1,117 @@
+"""Process and measurement models of the belief filter, shared by the car's UKF (filterpy, numpy)
+and the trainer's batched filter (torch): one definition of what a belief means.
+
+Belief state z = [s, d, e_psi, v, r] in the track frame of the car's path (shared.model).
+- Prediction: the shared vehicle model in the track frame, driven by the command last applied.
+- IMU: body acceleration at the reference point and yaw rate (`hx_imu`).
+- Ultrasonic: ranges to the lane walls ray-cast from the believed pose (`hx_ranges`).
+- The car ahead: the front gap predicted from the neighbour's own (age-compensated) belief (`hx_gap`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from marlcc.shared import sensors
+from marlcc.shared.model import VehicleParams, frenet_derivative, rk4_step
+from marlcc.shared.track import TrackArrays, curvature_at, to_world, wrap_s
+from marlcc.shared.xp import ops_for, wrap_angle
+
+HEADING_INDEX = 2
+"""Index of the angle in z: residuals and means of it wrap."""
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """Filter noise, 1-sigma. Process noise is per sqrt(second) (a white-noise rate)."""
+
+    process_std: tuple[float, float, float, float, float] = (0.02, 0.02, 0.05, 0.3, 0.3)
+    imu_accel_std_mps2: float = 0.3
+    """Larger than the sensor noise: it also covers vibration and the unmodelled lag mismatch."""
+    imu_gyro_std_radps: float = 0.02
+    range_std_m: float = 0.03
+    gap_std_m: float = 0.05
+
+    def process_cov(self, dt: float) -> np.ndarray:
+        return np.diag(np.square(self.process_std)) * dt
+
+
+NOISE = NoiseModel()
+
+
+def fx(z: Any, dt: float, u: Any, p: VehicleParams, track: TrackArrays) -> Any:
+    """Predict the belief state dt ahead under command u (RK4 of the Frenet model); angles wrapped."""
+    xp = ops_for(z)
+
+    def derivative(state: Any) -> Any:
+        return frenet_derivative(state, u, p, curvature_at(track, state[..., 0]))
+
+    out = rk4_step(derivative, z, dt)
+    return xp.stack(
+        [wrap_s(track, out[..., 0]), out[..., 1], wrap_angle(out[..., 2]), out[..., 3], out[..., 4]], axis=-1
+    )
+
+
+def hx_imu(z: Any, u: Any, p: VehicleParams) -> Any:
+    """[a_x, a_y, yaw rate] an IMU at the reference point reads (body frame, gravity removed)."""
+    xp = ops_for(z)
+    v, r = z[..., 3], z[..., 4]
+    ell = p.ref_offset_m
+    v_dot = (u[..., 0] - v) / p.tau_speed_s
+    r_dot = (v * u[..., 1] - r) / p.tau_yaw_s
+    return xp.stack([v_dot - ell * r * r, v * r + ell * r_dot, r], axis=-1)
+
+
+def world_pose(z: Any, track: TrackArrays) -> tuple[Any, Any, Any]:
+    """World (x, y, heading) of a belief state."""
+    x, y, centre_heading = to_world(track, z[..., 0], z[..., 1])
+    return x, y, centre_heading + z[..., 2]
+
+
+def hx_ranges(
+    z: Any,
+    track: TrackArrays,
+    walls: tuple[Any, Any, Any, Any],
+    mounts: tuple[sensors.Mount, ...] = sensors.MOUNTS,
+    rays_per_beam: int = 1,
+) -> Any:
+    """Expected ultrasonic ranges [..., B] to the walls from the believed pose."""
+    x, y, heading = world_pose(z, track)
+    ox, oy, ang = sensors.beam_origins(x, y, heading, mounts)
+    return sensors.cast_ranges(ox, oy, ang, walls, rays_per_beam)
+
+
+def hx_gap(z: Any, ahead_s: Any, length_m: float, lap_m: float | None = None) -> Any:
+    """Bumper-to-bumper gap to a car ahead on the same path at along-track position ahead_s."""
+    gap = ahead_s - z[..., 0] - length_m
+    if lap_m is not None:
+        gap = gap - lap_m * ops_for(gap).floor(gap / lap_m)
+    return gap
+
+
+def age_compensate(mean: Any, age_s: Any, accel_along_mps2: Any = 0.0) -> Any:
+    """A neighbour's belief mean carried forward by its message age (constant along-track acceleration)."""
+    xp = ops_for(mean)
+    v = mean[..., 3]
+    return xp.stack(
+        [
+            mean[..., 0] + v * age_s + 0.5 * accel_along_mps2 * age_s * age_s,
+            mean[..., 1],
+            mean[..., 2],
+            v + accel_along_mps2 * age_s,
+            mean[..., 4],
+        ],
+        axis=-1,
+    )
+
+
+def age_inflation(age_s: float, noise: NoiseModel = NOISE) -> np.ndarray:
+    """Covariance added to an age-compensated belief (process noise over the age)."""
+    return noise.process_cov(max(0.0, float(age_s)))
+
+
+def wall_segments(walls: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Split a track's [M, 4] wall array into the (x1, y1, x2, y2) tuple the ray cast takes."""
+    return walls[:, 0], walls[:, 1], walls[:, 2], walls[:, 3]

@@ -1,0 +1,54 @@
+"""The topic table: every Zenoh key expression the fleet uses, with its payload and rate."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Topic:
+    name: str
+    key_template: str
+    """Key expression with {fleet} and {car_id} placeholders."""
+    payload: str
+    rate_hz: float
+    description: str
+
+    def key(self, fleet: str, car_id: int) -> str:
+        _check_fleet(fleet)
+        return self.key_template.format(fleet=fleet, car_id=int(car_id))
+
+    def subscription(self, fleet: str) -> str:
+        """Key expression matching this topic for every car of the fleet."""
+        _check_fleet(fleet)
+        return self.key_template.format(fleet=fleet, car_id="*")
+
+    def car_id(self, key: str, fleet: str) -> int | None:
+        """The car id in a received key, or None if the key is not this topic of this fleet."""
+        prefix, _, suffix = self.key_template.format(fleet=fleet, car_id="\0").partition("\0")
+        if not (key.startswith(prefix) and key.endswith(suffix)):
+            return None
+        middle = key[len(prefix) : len(key) - len(suffix)]
+        return int(middle) if middle.isdigit() else None
+
+
+def _check_fleet(fleet: str) -> None:
+    if not fleet or any(c in fleet for c in "/*$?#"):
+        raise ValueError(f"fleet name {fleet!r} must be non-empty and contain none of / * $ ? #")
+
+
+BELIEF = Topic(
+    name="belief",
+    key_template="marlcc/{fleet}/car/{car_id}/belief",
+    payload="shared.belief binary BeliefMessage",
+    rate_hz=20.0,
+    description="each car's fused own-state belief (mean, covariance, intent), published every control tick",
+)
+STATUS = Topic(
+    name="status",
+    key_template="marlcc/{fleet}/car/{car_id}/status",
+    payload="UTF-8 JSON object (loop lag, missed deadlines, peers heard, guard state)",
+    rate_hz=1.0,
+    description="runtime health for fleet monitors and the HIL live view",
+)
+TOPICS: dict[str, Topic] = {t.name: t for t in (BELIEF, STATUS)}

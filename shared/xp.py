@@ -1,0 +1,65 @@
+"""A minimal array-module shim so the maths in `shared/` is written once.
+
+numpy is built in. The trainer registers torch (in `marlcc.trainer.torch_ops`) so the same
+functions run batched on tensors; `shared/` itself never imports torch.
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+
+
+def _np_where_safe_div(num: Any, den: Any, eps: float) -> Any:
+    return num / np.where(np.abs(den) < eps, np.where(den < 0, -eps, eps), den)
+
+
+NUMPY = SimpleNamespace(
+    name="numpy",
+    sin=np.sin,
+    cos=np.cos,
+    tan=np.tan,
+    arctan=np.arctan,
+    arctan2=np.arctan2,
+    sqrt=np.sqrt,
+    abs=np.abs,
+    sign=np.sign,
+    floor=np.floor,
+    exp=np.exp,
+    stack=lambda arrays, axis=-1: np.stack(arrays, axis=axis),
+    clip=np.clip,
+    where=np.where,
+    maximum=np.maximum,
+    minimum=np.minimum,
+    zeros_like=np.zeros_like,
+    ones_like=np.ones_like,
+    searchsorted=lambda edges, values: np.searchsorted(edges, values, side="right"),
+    asarray=np.asarray,
+    safe_div=_np_where_safe_div,
+    amin=lambda x, axis=-1: np.min(x, axis=axis),
+    amax=lambda x, axis=-1: np.max(x, axis=axis),
+)
+
+_REGISTRY: list[tuple[type, SimpleNamespace]] = []
+
+
+def register(array_type: type, ops: SimpleNamespace) -> None:
+    """Make `ops_for` return `ops` for arrays of `array_type` (the trainer registers torch.Tensor)."""
+    if all(t is not array_type for t, _ in _REGISTRY):
+        _REGISTRY.append((array_type, ops))
+
+
+def ops_for(x: Any) -> SimpleNamespace:
+    """The array module for `x`: a registered one for its type, numpy otherwise."""
+    for array_type, ops in _REGISTRY:
+        if isinstance(x, array_type):
+            return ops
+    return NUMPY
+
+
+def wrap_angle(angle: Any) -> Any:
+    """Wrap radians to [-pi, pi)."""
+    xp = ops_for(angle)
+    return angle - 2.0 * np.pi * xp.floor((angle + np.pi) / (2.0 * np.pi))

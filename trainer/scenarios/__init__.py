@@ -1,0 +1,1 @@
+"""Scenarios, one file each behind one small interface."""

@@ -1,0 +1,57 @@
+"""torch implementation of the `shared.xp` array-module shim, registered on import."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import torch
+from marlcc.shared import xp
+
+
+def _maximum(a, b):
+    return torch.clamp(a, min=b) if not torch.is_tensor(b) else torch.maximum(a, b)
+
+
+def _minimum(a, b):
+    return torch.clamp(a, max=b) if not torch.is_tensor(b) else torch.minimum(a, b)
+
+
+def _where(cond, a, b):
+    return torch.where(cond, a, b)
+
+
+def _safe_div(num, den, eps: float):
+    return num / torch.where(den.abs() < eps, torch.where(den < 0, -eps, eps).to(den.dtype), den)
+
+
+def _searchsorted(edges, values):
+    return torch.searchsorted(edges, values.contiguous(), right=True)
+
+
+TORCH = SimpleNamespace(
+    name="torch",
+    sin=torch.sin,
+    cos=torch.cos,
+    tan=torch.tan,
+    arctan=torch.atan,
+    arctan2=torch.atan2,
+    sqrt=torch.sqrt,
+    abs=torch.abs,
+    sign=torch.sign,
+    floor=torch.floor,
+    exp=torch.exp,
+    stack=lambda arrays, axis=-1: torch.stack(list(arrays), dim=axis),
+    clip=torch.clamp,
+    where=_where,
+    maximum=_maximum,
+    minimum=_minimum,
+    zeros_like=torch.zeros_like,
+    ones_like=torch.ones_like,
+    searchsorted=_searchsorted,
+    asarray=torch.as_tensor,
+    safe_div=_safe_div,
+    amin=lambda x, axis=-1: torch.amin(x, dim=axis),
+    amax=lambda x, axis=-1: torch.amax(x, dim=axis),
+)
+
+xp.register(torch.Tensor, TORCH)

@@ -1,0 +1,1 @@
+"""Vehicle runtime (runs on each car): drivers, UKF belief, Zenoh peers, ONNX policy, safety. No torch."""

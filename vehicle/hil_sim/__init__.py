@@ -1,0 +1,1 @@
+"""Hardware-in-the-loop emulator: a physics world that plays every car's serial devices on ptys."""

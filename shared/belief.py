@@ -26,6 +26,7 @@ import struct
 from dataclasses import dataclass
 
 import numpy as np
+
 from marlcc.shared.model import FRENET_STATE_NAMES
 
 MAGIC = b"MB"

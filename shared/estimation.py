@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
 from marlcc.shared import sensors
 from marlcc.shared.model import VehicleParams, frenet_derivative, rk4_step
 from marlcc.shared.track import TrackArrays, curvature_at, to_world, wrap_s

@@ -32,6 +32,7 @@ from dataclasses import dataclass, fields, replace
 from typing import Any
 
 import numpy as np
+
 from marlcc.shared.xp import ops_for
 
 GRAVITY_MPS2 = 9.81

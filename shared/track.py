@@ -17,6 +17,7 @@ from functools import cached_property
 from typing import Any, NamedTuple
 
 import numpy as np
+
 from marlcc.shared.xp import ops_for, wrap_angle
 
 

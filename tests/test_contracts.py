@@ -4,6 +4,7 @@ import struct
 
 import numpy as np
 import pytest
+
 from marlcc.shared import belief as B
 from marlcc.shared import observation as O
 from marlcc.shared import topics

@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+
 from marlcc.shared import linearization as FL
 from marlcc.shared import model as M
 from marlcc.shared import track as T

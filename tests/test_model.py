@@ -1,7 +1,8 @@
-import marlcc.trainer  # noqa: F401  registers torch with shared.xp
 import numpy as np
 import pytest
 import torch
+
+import marlcc.trainer  # noqa: F401  registers torch with shared.xp
 from marlcc.shared import model as M
 
 

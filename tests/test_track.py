@@ -2,6 +2,7 @@ import math
 
 import numpy as np
 import pytest
+
 from marlcc.shared import track as T
 
 TRACKS = {"testbed": T.testbed(), "ring": T.ring()}

@@ -1,0 +1,89 @@
+"""Motor controller: Pololu Maestro servo controller, compact protocol.
+
+Set Target: 0x84, channel, target & 0x7F, (target >> 7) & 0x7F, target in quarter-microseconds.
+Channel 0 drives the steering servo, channel 1 the ESC (configurable). The Maestro's own serial
+timeout (set in its settings) returns the outputs to their home positions when commands stop: the
+last-line failsafe if the runtime dies.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from marlcc.vehicle.drivers.framing import ParserStats
+
+CMD_SET_TARGET = 0x84
+COMMAND_LEN = 4
+
+
+def encode_set_target(channel: int, target_quarter_us: int) -> bytes:
+    if not 0 <= channel <= 23:
+        raise ValueError(f"Maestro channel {channel} out of 0..23")
+    t = max(0, min(0x3FFF, int(target_quarter_us)))
+    return bytes([CMD_SET_TARGET, channel, t & 0x7F, (t >> 7) & 0x7F])
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Maps a physical value (steering angle in rad, or speed set-point in m/s) to a pulse width."""
+
+    channel: int
+    neutral_us: float
+    """Pulse at value 0 (servo centre, ESC neutral)."""
+    us_per_unit: float
+    """Pulse change per rad (steering) or per m/s (ESC); negative flips the direction."""
+    min_us: float = 1000.0
+    max_us: float = 2000.0
+
+    def __post_init__(self) -> None:
+        if not self.min_us <= self.neutral_us <= self.max_us:
+            raise ValueError(
+                f"channel {self.channel}: neutral {self.neutral_us} us outside [{self.min_us}, {self.max_us}]"
+            )
+        if self.us_per_unit == 0:
+            raise ValueError(f"channel {self.channel}: us_per_unit must not be 0")
+
+    def pulse_us(self, value: float) -> float:
+        return min(self.max_us, max(self.min_us, self.neutral_us + self.us_per_unit * value))
+
+    def value(self, pulse_us: float) -> float:
+        """Inverse of `pulse_us` (inside the limits)."""
+        return (pulse_us - self.neutral_us) / self.us_per_unit
+
+    def command(self, value: float) -> bytes:
+        return encode_set_target(self.channel, round(4.0 * self.pulse_us(value)))
+
+    def neutral(self) -> bytes:
+        return encode_set_target(self.channel, round(4.0 * self.neutral_us))
+
+
+class MaestroParser:
+    """The device side of the protocol (for the HIL emulator): Set Target commands from a byte stream.
+
+    A command byte has the high bit set; data bytes don't. Anything else is skipped and counted.
+    """
+
+    def __init__(self) -> None:
+        self.stats = ParserStats()
+        self._buf = bytearray()
+
+    def feed(self, data: bytes) -> list[tuple[int, int]]:
+        """(channel, target in quarter-us) of every complete Set Target command."""
+        self._buf += data
+        out: list[tuple[int, int]] = []
+        while self._buf:
+            if self._buf[0] != CMD_SET_TARGET:
+                self._buf.pop(0)
+                self.stats.bytes_skipped += 1
+                continue
+            if len(self._buf) < COMMAND_LEN:
+                break
+            body = self._buf[1:COMMAND_LEN]
+            if any(b & 0x80 for b in body):  # a new command started inside this one
+                self.stats.checksum_errors += 1
+                self._buf.pop(0)
+                continue
+            out.append((body[0], body[1] | (body[2] << 7)))
+            self.stats.frames += 1
+            del self._buf[:COMMAND_LEN]
+        return out

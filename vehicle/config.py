@@ -1,0 +1,385 @@
+"""The car's configuration: one TOML file, loaded into typed dataclasses and validated at start-up.
+
+Every section is a dataclass below; every field has a default except the ones a car cannot guess
+(its serial device paths). Unknown keys and wrong types are errors that name the key
+(`ConfigError: safety.imu_stale_s: expected a number, got 'abc'`). `vehicle/car.example.toml`
+documents every key. The HIL launcher builds a `CarConfig` (or a plain dict of the same shape) and
+writes it with `write_config`, so the emulated fleet and real cars share one schema.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+import typing
+from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any
+
+from marlcc.shared import sensors, track
+from marlcc.shared.model import FULL_SIZE_CAR, TOY_CAR, VehicleParams
+
+VEHICLE_PARAMS = {"toy": TOY_CAR, "full_size": FULL_SIZE_CAR}
+"""Names `car.params` may give."""
+CONTROLLERS = ("policy", "cacc")
+
+
+class ConfigError(ValueError):
+    """A bad configuration: the message names the key and says what was expected."""
+
+
+@dataclass
+class CarSection:
+    id: int = 0
+    """Car id (0..65535); the command line's --id overrides it."""
+    fleet: str = "default"
+    """Fleet name: the middle of every Zenoh key (shared.topics)."""
+    track: str = "testbed"
+    """Map the car drives on (shared.track.TRACKS)."""
+    path_id: int = 0
+    """Which path of the map the track-frame belief refers to (sent in every belief)."""
+    params: str = "toy"
+    """Vehicle model parameters: toy | full_size."""
+    target_speed_mps: float = 0.8
+    """Cruise speed the car heads for."""
+    start_s_m: float = 0.0
+    """Along-track position the car starts at (the estimator's prior; the car has no absolute position sensor)."""
+    start_d_m: float = 0.0
+    """Lateral offset the car starts at."""
+    start_std_m: float = 0.05
+    """1-sigma uncertainty of the start position (along and across)."""
+
+
+@dataclass
+class DevicesSection:
+    imu: str = ""
+    """Serial port of the IMU (WitMotion protocol), e.g. /dev/ttyUSB0. Required."""
+    imu_baud: int = 115200
+    motor: str = ""
+    """Serial port of the Pololu Maestro (compact protocol), e.g. /dev/ttyACM0. Required."""
+    motor_baud: int = 115200
+    ultrasonic: dict[str, str] = field(default_factory=dict)
+    """Mount name (shared.sensors.MOUNT_NAMES) -> serial port of that range finder. Missing mounts are not used."""
+    ultrasonic_baud: int = 9600
+    reconnect_s: float = 0.5
+    """Pause between attempts to reopen a port that disappeared."""
+
+
+@dataclass
+class ServoCalibration:
+    channel: int = 0
+    """Maestro channel."""
+    neutral_us: float = 1500.0
+    """Pulse at value 0 (servo centre / ESC neutral)."""
+    us_per_unit: float = 1000.0
+    """Pulse change per rad (steering) or per m/s (throttle); negative flips the direction."""
+    min_us: float = 1000.0
+    max_us: float = 2000.0
+
+
+@dataclass
+class CalibrationSection:
+    steering: ServoCalibration = field(default_factory=lambda: ServoCalibration(channel=0, us_per_unit=-1000.0))
+    """Steering servo: value is the front-wheel angle in rad (left +)."""
+    throttle: ServoCalibration = field(default_factory=lambda: ServoCalibration(channel=1, us_per_unit=200.0))
+    """ESC: value is the speed set-point in m/s."""
+
+
+@dataclass
+class LoopSection:
+    rate_hz: float = 20.0
+    """Control loop rate."""
+    status_period_s: float = 1.0
+    """Period of the JSON status publication (shared.topics.STATUS)."""
+
+
+@dataclass
+class ZenohSection:
+    listen: list[str] = field(default_factory=list)
+    """Endpoints this car listens on, e.g. ["tcp/127.0.0.1:7450"]."""
+    connect: list[str] = field(default_factory=list)
+    """Endpoints of peers to connect to."""
+    multicast: bool = False
+    """Multicast scouting (off: unreliable on these networks and leaves loopback)."""
+
+
+@dataclass
+class PeersSection:
+    stale_after_s: float = 0.5
+    """A neighbour belief older than this (receiver clock minus its stamp) is dropped as stale."""
+    alive_after_s: float = 1.0
+    """A peer heard within this is shown alive in the health view."""
+    buffer_size: int = 256
+    """Ring buffer of received messages between two ticks (oldest dropped and counted when full)."""
+    inject_delay_s: float = 0.0
+    """Emulated extra receive-path delay (mean), for lossy-link tests. 0 = off."""
+    inject_delay_jitter_s: float = 0.0
+    """1-sigma jitter of the injected delay (truncated at 0)."""
+    inject_loss: float = 0.0
+    """Emulated probability of dropping a received message (0..1). 0 = off."""
+    inject_seed: int = 0
+    """Seed of the injected delay/loss draws."""
+
+
+@dataclass
+class PolicySection:
+    controller: str = "cacc"
+    """policy (ONNX + feedback linearization) | cacc (classical; also the fallback)."""
+    path: str = ""
+    """ONNX model file (required when controller = policy); relative paths are relative to the config file."""
+
+
+@dataclass
+class CaccSection:
+    headway_s: float = 0.6
+    """Constant time-gap spacing policy: desired gap = standstill_m + headway_s * v."""
+    standstill_m: float = 0.3
+    """Desired gap at rest."""
+    gap_gain: float = 0.8
+    """Acceleration per metre of spacing error (1/s^2)."""
+    speed_gain: float = 1.2
+    """Acceleration per m/s of closing speed (1/s)."""
+    cruise_gain: float = 1.0
+    """Acceleration per m/s of speed error towards the target speed (1/s)."""
+    feedforward: float = 1.0
+    """Weight of the leader's intended acceleration (cooperative term of CACC)."""
+    lateral_gain: float = 8.0
+    """Lane keeping: lateral acceleration per metre of offset (1/s^2)."""
+    lateral_damping: float = 5.0
+    """Lane keeping: lateral acceleration per m/s of lateral speed (1/s)."""
+    crossing_zone_m: float = 1.2
+    """FCFS crossing: a car within this distance of a conflict point holds it; others stop before it."""
+
+
+@dataclass
+class SafetySection:
+    imu_stale_s: float = 0.3
+    """No valid IMU sample for this long -> controlled stop."""
+    ranges_stale_s: float = 1.0
+    """No valid range from any ultrasonic sensor for this long -> controlled stop."""
+    max_position_std_m: float = 0.5
+    """Belief along- or cross-track std above this -> estimator invalid -> controlled stop."""
+    stop_decel_mps2: float = 1.5
+    """Deceleration of the controlled stop (speed set-point ramped down at this rate)."""
+    ttc_brake_s: float = 1.0
+    """Time to collision with the car ahead below this -> brake to stop."""
+    min_gap_m: float = 0.15
+    """Gap to anything ahead (range or belief) below this -> brake to stop."""
+    max_speed_mps: float = 2.0
+    """Speed set-point cap (also capped by the vehicle model's limit)."""
+    speed_rate_mps2: float = 3.0
+    """Largest change of the speed set-point per second."""
+    steer_rate_radps: float = 6.0
+    """Largest change of the steering angle per second."""
+
+
+@dataclass
+class RecordSection:
+    enabled: bool = True
+    directory: str = "logs"
+    """Where run logs (MCAP) go; relative paths are relative to the working directory."""
+    flush_period_s: float = 0.5
+    """The log is flushed at least this often (a crash loses at most this much)."""
+
+
+@dataclass
+class CarConfig:
+    car: CarSection = field(default_factory=CarSection)
+    devices: DevicesSection = field(default_factory=DevicesSection)
+    calibration: CalibrationSection = field(default_factory=CalibrationSection)
+    loop: LoopSection = field(default_factory=LoopSection)
+    zenoh: ZenohSection = field(default_factory=ZenohSection)
+    peers: PeersSection = field(default_factory=PeersSection)
+    policy: PolicySection = field(default_factory=PolicySection)
+    cacc: CaccSection = field(default_factory=CaccSection)
+    safety: SafetySection = field(default_factory=SafetySection)
+    record: RecordSection = field(default_factory=RecordSection)
+
+    @property
+    def vehicle(self) -> VehicleParams:
+        return VEHICLE_PARAMS[self.car.params]
+
+    @property
+    def track_map(self) -> track.Track:
+        return track.by_name(self.car.track)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+# ---------------------------------------------------------------------------------------------- loading
+
+
+def _typed(value: Any, hint: Any, key: str) -> Any:
+    """Check (and lightly coerce: int -> float) one value against a field's type hint."""
+    origin = typing.get_origin(hint)
+    if is_dataclass(hint):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key}: expected a table, got {value!r}")
+        return _build(hint, value, key)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: expected true or false, got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        return value
+    if origin is list:
+        (inner,) = typing.get_args(hint)
+        if not isinstance(value, list):
+            raise ConfigError(f"{key}: expected a list, got {value!r}")
+        return [_typed(v, inner, f"{key}[{i}]") for i, v in enumerate(value)]
+    if origin is dict:
+        _, inner = typing.get_args(hint)
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key}: expected a table, got {value!r}")
+        return {k: _typed(v, inner, f"{key}.{k}") for k, v in value.items()}
+    raise ConfigError(f"{key}: unsupported type {hint}")
+
+
+def _build(cls: type, data: dict[str, Any], prefix: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        where = f"{prefix}." if prefix else ""
+        raise ConfigError(f"{where}{unknown[0]}: unknown key (known: {', '.join(sorted(known))})")
+    kwargs = {}
+    for f in fields(cls):
+        key = f"{prefix}.{f.name}" if prefix else f.name
+        if f.name in data:
+            kwargs[f.name] = _typed(data[f.name], hints[f.name], key)
+        elif f.default is MISSING and f.default_factory is MISSING:
+            raise ConfigError(f"{key}: required")
+    return cls(**kwargs)
+
+
+def _require(ok: bool, key: str, message: str) -> None:
+    if not ok:
+        raise ConfigError(f"{key}: {message}")
+
+
+def validate(cfg: CarConfig) -> CarConfig:
+    """Range and cross-field checks; raises ConfigError naming the first bad key."""
+    c = cfg.car
+    _require(0 <= c.id <= 0xFFFF, "car.id", f"must be in 0..65535, got {c.id}")
+    _require(bool(c.fleet) and not any(ch in c.fleet for ch in "/*$?# "), "car.fleet",
+             f"must be non-empty without / * $ ? # or spaces, got {c.fleet!r}")
+    _require(c.track in track.TRACKS, "car.track", f"unknown map {c.track!r}; known: {', '.join(sorted(track.TRACKS))}")
+    _require(0 <= c.path_id <= 0xFFFF, "car.path_id", f"must be in 0..65535, got {c.path_id}")
+    _require(c.params in VEHICLE_PARAMS, "car.params", f"must be one of {', '.join(VEHICLE_PARAMS)}, got {c.params!r}")
+    _require(0.0 <= c.target_speed_mps <= VEHICLE_PARAMS[c.params].max_speed_mps, "car.target_speed_mps",
+             f"must be in [0, {VEHICLE_PARAMS[c.params].max_speed_mps}]")
+    _require(c.start_std_m > 0, "car.start_std_m", "must be > 0")
+    d = cfg.devices
+    _require(bool(d.imu), "devices.imu", "required: serial port of the IMU")
+    _require(bool(d.motor), "devices.motor", "required: serial port of the Maestro motor controller")
+    for name in d.ultrasonic:
+        _require(name in sensors.MOUNT_NAMES, f"devices.ultrasonic.{name}",
+                 f"unknown mount; known: {', '.join(sensors.MOUNT_NAMES)}")
+    for key in ("imu_baud", "motor_baud", "ultrasonic_baud"):
+        _require(getattr(d, key) > 0, f"devices.{key}", "must be > 0")
+    _require(d.reconnect_s > 0, "devices.reconnect_s", "must be > 0")
+    for name in ("steering", "throttle"):
+        s: ServoCalibration = getattr(cfg.calibration, name)
+        key = f"calibration.{name}"
+        _require(0 <= s.channel <= 23, f"{key}.channel", f"must be in 0..23, got {s.channel}")
+        _require(s.min_us <= s.neutral_us <= s.max_us, f"{key}.neutral_us", "must lie in [min_us, max_us]")
+        _require(s.us_per_unit != 0, f"{key}.us_per_unit", "must not be 0")
+    _require(cfg.calibration.steering.channel != cfg.calibration.throttle.channel, "calibration.throttle.channel",
+             "must differ from calibration.steering.channel")
+    _require(1.0 <= cfg.loop.rate_hz <= 200.0, "loop.rate_hz", f"must be in [1, 200], got {cfg.loop.rate_hz}")
+    _require(cfg.loop.status_period_s > 0, "loop.status_period_s", "must be > 0")
+    for key in ("listen", "connect"):
+        for i, ep in enumerate(getattr(cfg.zenoh, key)):
+            _require("/" in ep, f"zenoh.{key}[{i}]", f"expected an endpoint like tcp/127.0.0.1:7447, got {ep!r}")
+    p = cfg.peers
+    _require(p.stale_after_s > 0, "peers.stale_after_s", "must be > 0")
+    _require(p.alive_after_s > 0, "peers.alive_after_s", "must be > 0")
+    _require(p.buffer_size >= 1, "peers.buffer_size", "must be >= 1")
+    _require(p.inject_delay_s >= 0, "peers.inject_delay_s", "must be >= 0")
+    _require(p.inject_delay_jitter_s >= 0, "peers.inject_delay_jitter_s", "must be >= 0")
+    _require(0.0 <= p.inject_loss <= 1.0, "peers.inject_loss", "must be in [0, 1]")
+    _require(cfg.policy.controller in CONTROLLERS, "policy.controller",
+             f"must be one of {', '.join(CONTROLLERS)}, got {cfg.policy.controller!r}")
+    _require(cfg.policy.controller != "policy" or bool(cfg.policy.path), "policy.path",
+             "required when policy.controller = 'policy'")
+    for f in fields(SafetySection):
+        _require(getattr(cfg.safety, f.name) > 0, f"safety.{f.name}", "must be > 0")
+    for f in fields(CaccSection):
+        _require(getattr(cfg.cacc, f.name) >= 0, f"cacc.{f.name}", "must be >= 0")
+    _require(cfg.record.flush_period_s > 0, "record.flush_period_s", "must be > 0")
+    return cfg
+
+
+def from_dict(data: dict[str, Any]) -> CarConfig:
+    """A validated config from a dict of the TOML's shape (missing keys take their defaults)."""
+    return validate(_build(CarConfig, data, ""))
+
+
+def load_config(path: str | Path, car_id: int | None = None, controller: str | None = None) -> CarConfig:
+    """Read, override from the command line, validate. Relative policy paths resolve against the file."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path}: not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {path}: not valid TOML ({exc})") from None
+    data.setdefault("car", {})
+    data.setdefault("policy", {})
+    if isinstance(data["car"], dict) and car_id is not None:
+        data["car"]["id"] = car_id
+    if isinstance(data["policy"], dict) and controller is not None:
+        data["policy"]["controller"] = controller
+    cfg = from_dict(data)
+    if cfg.policy.path and not Path(cfg.policy.path).is_absolute():
+        cfg.policy.path = str((path.parent / cfg.policy.path).resolve())
+    return cfg
+
+
+# ---------------------------------------------------------------------------------------------- writing
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {value!r} as TOML")
+
+
+def _toml_table(data: dict[str, Any], prefix: str) -> list[str]:
+    scalars = [(k, v) for k, v in data.items() if not isinstance(v, dict)]
+    tables = [(k, v) for k, v in data.items() if isinstance(v, dict)]
+    lines = [f"[{prefix}]"] if prefix and (scalars or not tables) else []
+    lines += [f"{k} = {_toml_value(v)}" for k, v in scalars]
+    for k, v in tables:
+        lines += ["", *_toml_table(v, f"{prefix}.{k}" if prefix else k)]
+    return lines
+
+
+def to_toml(cfg: CarConfig | dict[str, Any]) -> str:
+    """TOML text of a config (a CarConfig, or a dict of the same shape, validated first)."""
+    cfg = from_dict(cfg) if isinstance(cfg, dict) else validate(cfg)
+    return "\n".join(_toml_table(cfg.to_dict(), "")).lstrip("\n") + "\n"
+
+
+def write_config(cfg: CarConfig | dict[str, Any], path: str | Path) -> Path:
+    """Write a validated config as TOML (the HIL launcher uses this for each emulated car)."""
+    path = Path(path)
+    path.write_text(to_toml(cfg))
+    return path

@@ -12,9 +12,11 @@ from __future__ import annotations
 
 import math
 import struct
+import time
 from dataclasses import dataclass
 
 from marlcc.vehicle.drivers.framing import FrameBuffer
+from marlcc.vehicle.drivers.serial_port import Clock, SerialReader
 
 BAUD = 115200
 HEADER = 0x55
@@ -81,3 +83,11 @@ class ImuParser:
 
     def feed(self, data: bytes) -> list[ImuPacket]:
         return [decode_packet(p) for p in self._frames.frames(data, packet_valid)]
+
+
+class ImuPort(SerialReader):
+    """The IMU on its serial port: items are `ImuPacket`s, stamped on arrival."""
+
+    def __init__(self, port: str, baud: int = BAUD, reconnect_s: float = 0.5, clock: Clock = time.monotonic) -> None:
+        self.parser = ImuParser()
+        super().__init__(port, baud, self.parser.feed, lambda: self.parser.stats, reconnect_s, clock)

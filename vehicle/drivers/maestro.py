@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from marlcc.vehicle.drivers.framing import ParserStats
+from marlcc.vehicle.drivers.serial_port import SerialWriter
 
 CMD_SET_TARGET = 0x84
 COMMAND_LEN = 4
@@ -87,3 +88,19 @@ class MaestroParser:
             self.stats.frames += 1
             del self._buf[:COMMAND_LEN]
         return out
+
+
+class MaestroPort(SerialWriter):
+    """The Maestro on its serial port: steering angle (rad) and speed set-point (m/s) through calibrations."""
+
+    def __init__(self, port: str, steering: Calibration, throttle: Calibration, baud: int = 115200,
+                 reconnect_s: float = 0.5) -> None:
+        super().__init__(port, baud, reconnect_s)
+        self.steering = steering
+        self.throttle = throttle
+
+    def command(self, steering_rad: float, speed_mps: float, now: float) -> bool:
+        return self.write(self.steering.command(steering_rad) + self.throttle.command(speed_mps), now)
+
+    def neutral(self, now: float) -> bool:
+        return self.write(self.steering.neutral() + self.throttle.neutral(), now)

@@ -6,7 +6,10 @@ Frame: 0xFF, H, L, SUM with SUM = (0xFF + H + L) & 0xFF; distance in mm = H * 25
 
 from __future__ import annotations
 
+import time
+
 from marlcc.vehicle.drivers.framing import FrameBuffer
+from marlcc.vehicle.drivers.serial_port import Clock, SerialReader
 
 BAUD = 9600
 HEADER = 0xFF
@@ -45,3 +48,11 @@ class UltrasonicParser:
 
     def feed(self, data: bytes) -> list[int]:
         return [decode_frame(f) for f in self._frames.frames(data, frame_valid)]
+
+
+class UltrasonicPort(SerialReader):
+    """One range finder on its serial port: items are distances in mm, stamped on arrival."""
+
+    def __init__(self, port: str, baud: int = BAUD, reconnect_s: float = 0.5, clock: Clock = time.monotonic) -> None:
+        self.parser = UltrasonicParser()
+        super().__init__(port, baud, self.parser.feed, lambda: self.parser.stats, reconnect_s, clock)

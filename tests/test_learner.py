@@ -1,0 +1,177 @@
+"""The CTDE PPO learner: rewards per algorithm, GAE, checkpoints, and a short run that learns."""
+
+import math
+
+import pytest
+import torch
+
+from marlcc.trainer.algos import ppo
+from marlcc.trainer.env_api import Observation, StepResult
+
+
+class LinePlatoon:
+    """A tiny VecEnv: N point cars on a line, each keeping 1 m behind the one ahead at 1 m/s.
+
+    Car 0 follows a virtual leader. Action 0 is the acceleration; action 1 a lateral acceleration
+    that should keep the lateral offset at zero. Local reward -(gap error^2 + speed error^2 +
+    offset^2); the team reward is their sum, so coalition values are exact counterfactual steps.
+    """
+
+    dt = 0.1
+    horizon = 40
+
+    def __init__(self, num_envs: int = 16, num_agents: int = 3, seed: int = 0) -> None:
+        self.num_envs, self.num_agents = num_envs, num_agents
+        self.obs_dim, self.action_dim = 6, 2
+        self.state_dim = 4 * num_agents
+        self.action_scale = torch.tensor([2.0, 2.0])
+        self.learning_mask = torch.ones(num_envs, num_agents, dtype=torch.bool)
+        self.gen = torch.Generator().manual_seed(seed)
+        self.z = torch.zeros(num_envs, num_agents, 4)  # gap error, speed error, offset, lateral speed
+        self.t = torch.zeros(num_envs, dtype=torch.long)
+
+    def _fresh(self, n: int) -> torch.Tensor:
+        return 0.5 * torch.randn(n, self.num_agents, 4, generator=self.gen)
+
+    def _observe(self) -> Observation:
+        ahead = torch.cat([torch.zeros_like(self.z[:, :1, 1]), self.z[:, :-1, 1]], 1)
+        obs = torch.cat([self.z, ahead.unsqueeze(-1), self.t.view(-1, 1, 1).expand(-1, self.num_agents, 1) / 40], -1)
+        return Observation(obs=obs, state=self.z.reshape(self.num_envs, -1))
+
+    def _next(self, z: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """z [..., N, 4], actions [..., N, 2] -> next z."""
+        gap, dv, off, vy = z.unbind(-1)
+        ahead_dv = torch.cat([torch.zeros_like(dv[..., :1]), dv[..., :-1]], -1)
+        dv = dv + self.dt * actions[..., 0]
+        gap = gap + self.dt * (ahead_dv - dv)
+        vy = vy + self.dt * actions[..., 1]
+        off = off + self.dt * vy
+        return torch.stack([gap, dv, off, vy], -1)
+
+    @staticmethod
+    def _local_reward(z: torch.Tensor) -> torch.Tensor:
+        return -(z[..., 0] ** 2 + z[..., 1] ** 2 + z[..., 2] ** 2).clamp(max=10.0)
+
+    def reset(self, seed: int | None = None) -> Observation:
+        if seed is not None:
+            self.gen.manual_seed(seed)
+        self.z = self._fresh(self.num_envs)
+        self.t.zero_()
+        return self._observe()
+
+    def default_actions(self) -> torch.Tensor:
+        return torch.zeros(self.num_envs, self.num_agents, self.action_dim)
+
+    def coalition_values(self, actions: torch.Tensor, coalitions: torch.Tensor) -> torch.Tensor:
+        mixed = torch.where(coalitions.unsqueeze(-1), actions.unsqueeze(1), self.default_actions().unsqueeze(1))
+        z = self._next(self.z.unsqueeze(1).expand(-1, coalitions.shape[1], -1, -1), mixed)
+        return self._local_reward(z).sum(-1)
+
+    def step(self, actions: torch.Tensor) -> StepResult:
+        self.z = self._next(self.z, actions)
+        reward = self._local_reward(self.z)
+        self.t += 1
+        done = self.t >= self.horizon
+        if done.any():
+            self.z[done] = self._fresh(int(done.sum()))
+            self.t[done] = 0
+        o = self._observe()
+        info = {"collisions": torch.zeros(self.num_envs), "final_steps": torch.full((self.num_envs,), 40.0)}
+        return StepResult(o.obs, o.state, reward, reward.sum(-1), done, info)
+
+
+def small_args(**kw) -> ppo.Args:
+    base = dict(scenario="line", algorithm="marlcc", seed=3, num_envs=16, num_steps=40, total_env_steps=16 * 40 * 12,
+                update_epochs=4, num_minibatches=4, learning_rate=1e-3, anneal_lr=False, shapley_samples=16)
+    base.update(kw)
+    return ppo.Args(**base)
+
+
+def test_the_fake_env_coalition_values_match_the_step():
+    env = LinePlatoon(num_envs=4, num_agents=3)
+    env.reset(seed=1)
+    actions = torch.randn(4, 3, 2)
+    full = torch.ones(4, 1, 3, dtype=torch.bool)
+    expected = env.coalition_values(actions, full)[:, 0]
+    assert torch.allclose(env.step(actions).team_reward, expected)
+
+
+@pytest.mark.parametrize("algorithm, kw", [
+    ("marlcc", {}), ("mappo", {}), ("ippo", {}), ("marlcc", {"no_shapley": True}),
+])
+def test_agent_rewards_by_algorithm(algorithm, kw):
+    env = LinePlatoon(num_envs=4, num_agents=3)
+    learner = ppo.Learner(small_args(algorithm=algorithm, num_envs=4, **kw), env=env)
+    actions = torch.rand(4, 3, 2) * 2 - 1
+    mask = env.learning_mask
+    credit = None if (algorithm != "marlcc" or kw) else learner.shapley_credit(actions, mask)
+    result = env.step(actions)
+    r = learner.agent_rewards(result, mask, credit)
+    if algorithm == "ippo":
+        assert torch.equal(r, result.reward)
+    elif algorithm == "mappo":
+        assert torch.equal(r, result.team_reward.unsqueeze(1).expand(4, 3))
+    else:  # the Shapley credits, or the equal split, sum to the team reward
+        assert torch.allclose(r.sum(1), result.team_reward, atol=1e-5)
+        if not kw:
+            assert not torch.allclose(r, result.team_reward.unsqueeze(1).expand(4, 3) / 3, atol=1e-3)
+
+
+def test_gae_matches_a_hand_computation():
+    rewards = torch.tensor([1.0, 2.0, 3.0]).view(3, 1, 1)
+    values = torch.tensor([0.5, 0.4, 0.3]).view(3, 1, 1)
+    dones = torch.tensor([0.0, 1.0, 0.0]).view(3, 1)
+    next_value = torch.tensor([[0.2]])
+    g, lam = 0.9, 0.8
+    adv, ret = ppo.compute_gae(rewards, values, dones, next_value, g, lam)
+    d2 = 3.0 + g * 0.2 - 0.3
+    d1 = 2.0 - 0.4  # the episode ended at t = 1: no bootstrap, no carry from t = 2
+    d0 = 1.0 + g * 0.4 - 0.5
+    expected = torch.tensor([d0 + g * lam * d1, d1, d2]).view(3, 1, 1)
+    assert torch.allclose(adv, expected)
+    assert torch.allclose(ret, expected + values)
+
+
+def test_running_norm_matches_batch_statistics():
+    norm = ppo.RunningNorm(3)
+    data = torch.randn(500, 3, generator=torch.Generator().manual_seed(0)) * torch.tensor([1.0, 5.0, 0.1]) + 2.0
+    for chunk in data.split(100):
+        norm.update(chunk)
+    assert torch.allclose(norm.mean, data.mean(0).double().float(), atol=1e-4)
+    assert torch.allclose(norm.var, data.var(0, unbiased=False), rtol=1e-3)
+
+
+def test_bad_args_are_refused_with_a_reason():
+    with pytest.raises(ValueError, match="algorithm 'ddpg'"):
+        small_args(algorithm="ddpg")
+    with pytest.raises(ValueError, match="ablation of marlcc"):
+        small_args(algorithm="mappo", no_shapley=True)
+    with pytest.raises(ValueError, match="less than one iteration"):
+        small_args(total_env_steps=10)
+
+
+def test_checkpoint_resume_continues_identically():
+    a = ppo.Learner(small_args(total_env_steps=16 * 40 * 3), env=LinePlatoon(seed=5))
+    a.iterate()
+    ckpt = a.state_dict()
+    b = ppo.Learner(small_args(total_env_steps=16 * 40 * 3), env=LinePlatoon(seed=5))
+    b.load_state_dict(ckpt)
+    assert b.iteration == 1 and b.global_step == a.global_step
+    for pa, pb in zip(a.agent.parameters(), b.agent.parameters(), strict=True):
+        assert torch.equal(pa, pb)
+    actor = ppo.actor_from_checkpoint(ckpt)
+    obs = torch.randn(7, 6)
+    assert torch.equal(actor(obs), a.agent.actor(obs))
+
+
+@pytest.mark.parametrize("algorithm", ["marlcc", "mappo"])
+def test_short_training_improves_the_return(algorithm):
+    torch.set_num_threads(1)
+    learner = ppo.Learner(small_args(algorithm=algorithm), env=LinePlatoon(seed=7))
+    returns = []
+    while not learner.done:
+        stats = learner.iterate()
+        returns.append(stats["episode_return"])
+        assert math.isfinite(stats["policy_loss"]) and math.isfinite(stats["value_loss"])
+    first, last = sum(returns[:2]) / 2, sum(returns[-2:]) / 2
+    assert last > first + 0.25 * abs(first), returns

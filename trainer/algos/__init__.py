@@ -1,0 +1,1 @@
+"""Learners on the batched simulator: one readable file per algorithm family."""

@@ -1,16 +1,86 @@
-"""`marlcc-train`: training, evaluation, plots and ONNX export."""
+"""`marlcc-train`: training, evaluation, plots and ONNX export.
+
+    marlcc-train train --scenario testbed --algorithm marlcc --seed 1 --budget 2000000
+    marlcc-train evaluate --checkpoint runs/testbed_marlcc_s1/checkpoint.pt --episodes 20
+    marlcc-train evaluate --controller cacc --scenario testbed
+    marlcc-train plot runs/*/progress.csv --out curves.png
+    marlcc-train export --checkpoint runs/testbed_marlcc_s1/checkpoint.pt --out models/testbed.onnx
+
+A run directory holds `args.json`, `progress.csv` (one row per iteration), TensorBoard events and
+`checkpoint.pt` (written every `--checkpoint-every` iterations and at the end); `train --resume`
+continues from it (networks, optimizer, counters and random streams; the envs start new episodes).
+"""
 
 from __future__ import annotations
 
 import argparse
+import ast
+import csv
+import dataclasses
+import inspect
+import json
+import math
+import pathlib
 import sys
+import time
+from typing import Any, TextIO
 
 COMMANDS = {
     "train": "train an algorithm on a scenario (progress, CSV/TensorBoard logs, checkpoints, resumable)",
-    "evaluate": "evaluate a checkpoint or a classical controller: return, collisions, spacing error, ...",
+    "evaluate": "evaluate a checkpoint, an ONNX policy or a classical controller: return, collisions, spacing, ...",
     "plot": "training curves over seeds with confidence bands (PNG)",
     "export": "write the deterministic belief-conditioned actor to ONNX with layout metadata",
 }
+
+
+# -- argument parsing: every ppo.Args field is an option, its docstring the help ---------------------
+def _field_docs(cls: type) -> dict[str, str]:
+    """The one-line docstrings under the fields of a dataclass (read from its source)."""
+    tree = ast.parse(inspect.getsource(cls))
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    docs = {}
+    for node, nxt in zip(body, body[1:], strict=False):
+        if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(nxt, ast.Expr) \
+                and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str):
+            docs[node.target.id] = nxt.value.value
+    return docs
+
+
+def _add_args_options(parser: argparse.ArgumentParser) -> None:
+    from marlcc.trainer.algos import ppo
+
+    docs = _field_docs(ppo.Args)
+    for f in dataclasses.fields(ppo.Args):
+        flag = "--" + f.name.replace("_", "-")
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        help_ = docs.get(f.name, "") + f" (default: {default})"
+        if f.name == "env_kwargs":
+            parser.add_argument("--env", dest="env_kwargs", action="append", default=[], metavar="KEY=JSON",
+                                help="extra scenario keyword, e.g. --env packet_loss=0.1 (repeatable)")
+        elif isinstance(default, bool):
+            parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=default, help=help_)
+        elif f.name == "target_kl" or f.name == "num_agents":
+            parser.add_argument(flag, dest=f.name, type=float if f.name == "target_kl" else int, default=default,
+                                help=help_)
+        else:
+            kind = type(default)
+            parser.add_argument(flag, dest=f.name, type=(lambda s: int(float(s))) if kind is int else kind,
+                                default=default, help=help_)
+    parser.add_argument("--budget", dest="total_env_steps", type=lambda s: int(float(s)),
+                        help="alias of --total-env-steps (environment frames)")
+
+
+def _parse_env_kwargs(items: list[str]) -> dict[str, Any]:
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"marlcc-train: --env expects KEY=VALUE, got {item!r}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -20,14 +90,186 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="commands:\n" + "\n".join(f"  {k:<9} {v}" for k, v in COMMANDS.items()),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("command", choices=sorted(COMMANDS))
+    sub = parser.add_subparsers(dest="command", required=True, metavar="command")
+
+    train = sub.add_parser("train", help=COMMANDS["train"])
+    _add_args_options(train)
+    train.add_argument("--run-dir", type=pathlib.Path, help="output folder (default runs/<scenario>_<algo>_s<seed>)")
+    train.add_argument("--runs-root", type=pathlib.Path, default=pathlib.Path("runs"), help="parent of run folders")
+    train.add_argument("--resume", action="store_true", help="continue from <run-dir>/checkpoint.pt")
+    train.add_argument("--checkpoint-every", type=int, default=10, help="iterations between checkpoints")
+    train.add_argument("--max-minutes", type=float, default=None,
+                       help="stop (with a checkpoint) after this wall time; --resume continues")
+    train.add_argument("--no-tensorboard", action="store_true", help="CSV log only")
+    train.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    ev = sub.add_parser("evaluate", help=COMMANDS["evaluate"])
+    who = ev.add_mutually_exclusive_group(required=True)
+    who.add_argument("--checkpoint", type=pathlib.Path, help="a train checkpoint.pt")
+    who.add_argument("--onnx", type=pathlib.Path, help="an exported policy (run through onnxruntime)")
+    who.add_argument("--controller", choices=["cacc", "idm"], help="a classical controller of the simulator")
+    ev.add_argument("--scenario", help="default: the checkpoint's or the model's scenario (testbed otherwise)")
+    ev.add_argument("--episodes", type=int, default=20)
+    ev.add_argument("--num-envs", type=int, default=10, help="episodes run in parallel")
+    ev.add_argument("--num-agents", type=int, default=None)
+    ev.add_argument("--seed", type=int, default=1000, help="evaluation seed (distinct from training seeds)")
+    ev.add_argument("--no-belief", action="store_true", help="evaluate with the no-belief observation")
+    ev.add_argument("--no-dgc", action="store_true", help="evaluate with raw actions (no feedback linearization)")
+    ev.add_argument("--json", type=pathlib.Path, help="write per-episode and aggregated metrics here")
+
+    pl = sub.add_parser("plot", help=COMMANDS["plot"])
+    pl.add_argument("csv", nargs="+", type=pathlib.Path, help="progress.csv files (seeds of one label are pooled)")
+    pl.add_argument("--metric", default="episode_return", help="column to plot")
+    pl.add_argument("--out", type=pathlib.Path, default=pathlib.Path("curves.png"))
+    pl.add_argument("--title", default=None)
+
+    ex = sub.add_parser("export", help=COMMANDS["export"])
+    ex.add_argument("--checkpoint", type=pathlib.Path, required=True)
+    ex.add_argument("--out", type=pathlib.Path, required=True)
+    ex.add_argument("--check", type=int, default=10_000, help="observations compared onnxruntime vs torch (0: skip)")
     return parser
 
 
+# -- train ------------------------------------------------------------------------------------------
+CSV_FIELDS = ("iteration", "global_step", "wall_s", "episode_return", "episodes", "episode_collisions",
+              "mean_step_reward", "policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac",
+              "explained_variance", "frames_per_s", "rollout_s", "update_s", "credit_s", "learning_rate")
+
+
+def progress_line(it: int, total: int, stats: dict[str, float], elapsed_s: float, width: int = 24) -> str:
+    frac = it / max(1, total)
+    bar = "#" * int(frac * width) + "." * (width - int(frac * width))
+    eta = elapsed_s / frac * (1 - frac) if frac > 0 else math.nan
+    ret = stats.get("episode_return", math.nan)
+    col = stats.get("episode_collisions", math.nan)
+    return (f"\r[{bar}] {100 * frac:5.1f}% it {it}/{total} frames {int(stats['global_step']):,} "
+            f"return {ret:9.2f} coll/ep {col:5.2f} {stats['frames_per_s']:6.0f} f/s eta {eta / 60:5.1f} min")
+
+
+def _csv_row(stats: dict[str, float], wall_s: float) -> dict[str, Any]:
+    row = {k: stats.get(k, "") for k in CSV_FIELDS}
+    row["wall_s"] = round(wall_s, 2)
+    return row
+
+
+def cmd_train(ns: argparse.Namespace, out: TextIO = sys.stderr) -> int:
+    import torch
+
+    from marlcc.trainer.algos import ppo
+
+    fields = {f.name for f in dataclasses.fields(ppo.Args)}
+    values = {k: v for k, v in vars(ns).items() if k in fields}
+    values["env_kwargs"] = _parse_env_kwargs(ns.env_kwargs)
+    if values.get("total_env_steps") is None:
+        values.pop("total_env_steps")
+    args = ppo.Args(**values)
+    run_dir = ns.run_dir or ns.runs_root / args.run_name
+    ckpt_path = run_dir / "checkpoint.pt"
+    if ckpt_path.exists() and not ns.resume:
+        raise SystemExit(f"marlcc-train: {ckpt_path} exists; pass --resume to continue it or choose --run-dir")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    learner = ppo.Learner(args)
+    wall_offset = 0.0
+    if ns.resume and ckpt_path.exists():
+        ckpt = torch.load(ckpt_path, weights_only=False)
+        now = dataclasses.asdict(args)
+        if ckpt["args"] != now:
+            diff = {k: (ckpt["args"].get(k), v) for k, v in now.items() if ckpt["args"].get(k) != v}
+            raise SystemExit(f"marlcc-train: --resume with different settings {diff} (checkpoint, now)")
+        learner.load_state_dict(ckpt)
+        wall_offset = ckpt.get("wall_s", 0.0)
+        print(f"resumed {ckpt_path} at iteration {learner.iteration}", file=out)
+    (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2))
+    writer = None
+    if not ns.no_tensorboard:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(run_dir / "tb"))
+    csv_path = run_dir / "progress.csv"
+    new_csv = not csv_path.exists() or not ns.resume
+    start = time.monotonic()
+
+    def save() -> None:
+        state = learner.state_dict()
+        state["wall_s"] = wall_offset + time.monotonic() - start
+        torch.save(state, ckpt_path.with_suffix(".tmp"))
+        ckpt_path.with_suffix(".tmp").replace(ckpt_path)
+
+    with csv_path.open("w" if new_csv else "a", newline="") as fh:
+        log = csv.DictWriter(fh, fieldnames=CSV_FIELDS)
+        if new_csv:
+            log.writeheader()
+        while not learner.done:
+            stats = learner.iterate()
+            wall = wall_offset + time.monotonic() - start
+            log.writerow(_csv_row(stats, wall))
+            fh.flush()
+            if writer is not None:
+                for key, val in stats.items():
+                    if isinstance(val, int | float) and math.isfinite(val):
+                        writer.add_scalar(key, val, int(stats["global_step"]))
+            if not ns.quiet:
+                print(progress_line(learner.iteration, args.num_iterations, stats, time.monotonic() - start),
+                      end="", file=out, flush=True)
+            if learner.iteration % ns.checkpoint_every == 0:
+                save()
+            if ns.max_minutes is not None and time.monotonic() - start > 60 * ns.max_minutes:
+                print(f"\nstopped after {ns.max_minutes} min at iteration {learner.iteration}; --resume continues",
+                      file=out)
+                break
+    save()
+    if writer is not None:
+        writer.close()
+    print(f"\n{run_dir}: {learner.iteration} iterations, {learner.global_step:,} frames", file=out)
+    return 0
+
+
+# -- evaluate / plot / export -------------------------------------------------------------------------
+def cmd_evaluate(ns: argparse.Namespace) -> int:
+    from marlcc.trainer import evaluate
+
+    report = evaluate.evaluate_cli(ns)
+    print(evaluate.format_report(report))
+    if ns.json:
+        ns.json.parent.mkdir(parents=True, exist_ok=True)
+        ns.json.write_text(json.dumps(report, indent=2))
+    return 0
+
+
+def cmd_plot(ns: argparse.Namespace) -> int:
+    from marlcc.trainer import plots
+
+    plots.plot_curves(ns.csv, ns.out, metric=ns.metric, title=ns.title)
+    print(f"wrote {ns.out}")
+    return 0
+
+
+def cmd_export(ns: argparse.Namespace) -> int:
+    import torch
+
+    from marlcc.trainer import export
+    from marlcc.trainer.algos import ppo
+
+    ckpt = torch.load(ns.checkpoint, weights_only=False)
+    actor = ppo.actor_from_checkpoint(ckpt)
+    a = ppo.Args(**ckpt["args"])
+    label = "_".join([a.algorithm, *[t for t, on in (("noshap", a.no_shapley), ("nobelief", a.no_belief),
+                                                       ("nodgc", a.no_dgc)) if on]])
+    path = export.export_actor(actor, ns.out, a.scenario, label, ckpt["action_scale"])
+    print(f"wrote {path} ({path.stat().st_size:,} bytes)")
+    if ns.check:
+        dev = export.max_deviation(actor, path, count=ns.check)
+        print(f"onnxruntime vs torch on {ns.check} observations: max |diff| = {dev:.2e}")
+        if dev > 1e-5:
+            print("marlcc-train export: deviation above 1e-5", file=sys.stderr)
+            return 1
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
-    build_parser().parse_args(argv)
-    print("marlcc-train: not implemented yet (see the learner issue)", file=sys.stderr)
-    return 2
+    ns = build_parser().parse_args(argv)
+    handlers = {"train": cmd_train, "evaluate": cmd_evaluate, "plot": cmd_plot, "export": cmd_export}
+    return handlers[ns.command](ns)
 
 
 if __name__ == "__main__":

@@ -105,8 +105,9 @@ def plan_monte_carlo(num_envs: int, num_agents: int, samples: int = DEFAULT_SAMP
         raise ValueError(f"Monte Carlo Shapley needs samples >= 1, got {samples}")
     E, N, K = num_envs, num_agents, samples
     draws = K - K // 2 if antithetic else K
-    order = torch.rand(E, draws, N, generator=generator, device=generator.device if generator else device).argsort(-1)
-    rank = order.argsort(-1).to(device)  # [E, K, N] position of each agent in the permutation
+    # [E, K, N] position of each agent in its permutation (the inverse of a uniform permutation is uniform)
+    rank = torch.rand(E, draws, N, generator=generator, device=generator.device if generator else device)
+    rank = rank.argsort(-1).to(device)
     if antithetic:  # each permutation with its reverse: negatively correlated marginals (Mitchell et al., 2022)
         rank = torch.cat([rank, (N - 1 - rank)[:, : K // 2]], dim=1)
     prefix_len = torch.arange(1, N, device=device)  # prefixes of length 1..N-1

@@ -1,0 +1,93 @@
+"""Training curves over seeds with confidence bands (PNG), from `marlcc-train train` progress.csv files.
+
+Runs are grouped by label (scenario, algorithm and ablation tags, read from the run's args.json,
+else the folder name without its `_s<seed>` suffix); each seed is interpolated onto a common
+frame grid, and the band is the 95 % Student-t confidence interval of the mean over seeds.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import pathlib
+import re
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+
+T_95 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26}
+"""Two-sided 95 % Student-t quantiles by degrees of freedom (1.96 beyond)."""
+
+
+def read_curve(path: pathlib.Path, metric: str) -> tuple[np.ndarray, np.ndarray]:
+    """(global_step, metric) of one progress.csv, rows where the metric is a finite number."""
+    steps, vals = [], []
+    with path.open() as fh:
+        for row in csv.DictReader(fh):
+            try:
+                x, y = float(row["global_step"]), float(row[metric])
+            except (KeyError, ValueError):
+                continue
+            if math.isfinite(y):
+                steps.append(x)
+                vals.append(y)
+    return np.asarray(steps), np.asarray(vals)
+
+
+def run_label(csv_path: pathlib.Path) -> str:
+    args_path = csv_path.parent / "args.json"
+    if args_path.exists():
+        a = json.loads(args_path.read_text())
+        tags = [t for t, k in (("no-shapley", "no_shapley"), ("no-belief", "no_belief"), ("no-dgc", "no_dgc"))
+                if a.get(k)]
+        return " ".join([a["scenario"], a["algorithm"], *tags])
+    return re.sub(r"_s\d+$", "", csv_path.parent.name)
+
+
+def mean_band(curves: Sequence[tuple[np.ndarray, np.ndarray]], points: int = 100
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(grid, mean, half-width of the 95 % CI) of curves interpolated on their common frame range."""
+    curves = [c for c in curves if c[0].size > 0]
+    if not curves:
+        raise ValueError("no finite points to plot")
+    lo = max(c[0][0] for c in curves)
+    hi = min(c[0][-1] for c in curves)
+    grid = np.linspace(lo, hi, points) if hi > lo else np.array([lo])
+    ys = np.stack([np.interp(grid, x, y) for x, y in curves])
+    n = ys.shape[0]
+    half = T_95.get(n - 1, 1.96) * ys.std(0, ddof=1) / math.sqrt(n) if n > 1 else np.zeros_like(grid)
+    return grid, ys.mean(0), half
+
+
+def plot_curves(csv_paths: Iterable[pathlib.Path], out: pathlib.Path, metric: str = "episode_return",
+                title: str | None = None) -> dict[str, int]:
+    """Write a PNG of `metric` against frames, one line + band per label; returns seeds per label."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups: dict[str, list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)
+    for path in csv_paths:
+        groups[run_label(pathlib.Path(path))].append(read_curve(pathlib.Path(path), metric))
+    if not groups:
+        raise ValueError("no progress.csv given")
+    scenarios = sorted({label.split()[0] for label in groups})
+    fig, axes = plt.subplots(1, len(scenarios), figsize=(6 * len(scenarios), 4), squeeze=False)
+    for ax, scenario in zip(axes[0], scenarios, strict=True):
+        for label in sorted(lbl for lbl in groups if lbl.split()[0] == scenario):
+            grid, mean, half = mean_band(groups[label])
+            line = ax.plot(grid, mean, label=f"{label.split(' ', 1)[1]} (n={len(groups[label])})")[0]
+            ax.fill_between(grid, mean - half, mean + half, color=line.get_color(), alpha=0.2)
+        ax.set_title(scenario if title is None else f"{title}: {scenario}")
+        ax.set_xlabel("environment frames")
+        ax.set_ylabel(metric.replace("_", " "))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return {k: len(v) for k, v in groups.items()}

@@ -1,0 +1,531 @@
+"""The emulated fleet: the world, its device emulators, and N real `marlcc-vehicle` processes.
+
+`Fleet` builds a `World`, puts every car's seven devices on ptys (five range finders, IMU, Maestro),
+writes each car's config with the runtime's own writer (`vehicle.config.write_config`: the pty paths,
+loopback Zenoh endpoints, controller, start position on the track, link faults), starts the runtimes and
+then plays the world in real time at the world rate. The runtimes get nothing but bytes on their ports.
+
+The launcher also joins the fleet's Zenoh mesh as a monitor: it subscribes to every car's status and
+belief topics (what the cars publish anyway) to show the live view and to score beliefs against the
+world's ground truth afterwards. Nothing flows from the world to a car except device bytes.
+
+Every process started here is stopped and reaped: SIGTERM then SIGKILL on the way out (also on Ctrl-C
+and on an exception), and each runtime gets PR_SET_PDEATHSIG so it dies with a launcher killed by -9.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import resource
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from marlcc.shared import belief as belief_codec
+from marlcc.shared import sensors, topics
+from marlcc.shared.track import Track, testbed
+from marlcc.vehicle import config as car_config
+from marlcc.vehicle.drivers import maestro
+from marlcc.vehicle.hil_sim import faults as F
+from marlcc.vehicle.hil_sim.devices import (
+    MAESTRO_TIMEOUT_S,
+    ImuEmulator,
+    MotorCalibration,
+    MotorEmulator,
+    UltrasonicEmulator,
+)
+from marlcc.vehicle.hil_sim.world import World, WorldConfig
+
+DEFAULT_POLICY = "models/testbed.onnx"
+EXIT_OK, EXIT_COLLISION, EXIT_NOT_ANSWERING, EXIT_STARTUP, EXIT_INTERRUPTED = 0, 3, 4, 5, 130
+_PR_SET_PDEATHSIG = 1
+
+
+@dataclass(frozen=True)
+class FleetOptions:
+    """One fleet run, as the command line gives it."""
+
+    cars: int = 5
+    """Number of emulated cars and runtime processes."""
+    duration_s: float = 60.0
+    """Seconds of driving, counted once every car is up."""
+    controller: str = "cacc"
+    """policy | cacc, passed to every runtime."""
+    policy_path: str = DEFAULT_POLICY
+    """ONNX model for --controller policy."""
+    faults: tuple[F.Fault, ...] = ()
+    """Device and link faults."""
+    seed: int = 0
+    """Seed of the world (parameters, noise) and of the link-fault draws."""
+    world_rate_hz: float = 200.0
+    """Physics rate of the world."""
+    run_dir: Path = Path("out/fleet-run")
+    """Where the cars' configs, logs and recordings go."""
+    target_speed_mps: float | None = None
+    """Cruise speed of every car; None keeps the runtime's default."""
+    startup_timeout_s: float = 40.0
+    """Every car must have published its status within this."""
+    answer_timeout_s: float = 3.5
+    """A car silent on its status topic for this long (or whose process ended) stops the run."""
+    motor_timeout_s: float = MAESTRO_TIMEOUT_S
+    """The emulated Maestro's serial timeout."""
+    record: bool = True
+    """Let the runtimes write their MCAP logs (under run_dir/logs)."""
+    fleet_name: str = ""
+    """Zenoh fleet name; empty picks a unique one (so runs never hear each other)."""
+    spawn: bool = True
+    """Start the runtimes here; False (`marlcc-hil world`) waits for runtimes started by hand with the configs."""
+
+    def __post_init__(self) -> None:
+        if self.cars < 1:
+            raise ValueError(f"--cars must be >= 1, got {self.cars}")
+        if not self.duration_s > 0:
+            raise ValueError(f"--duration must be > 0, got {self.duration_s}")
+        if self.controller not in car_config.CONTROLLERS:
+            known = ", ".join(car_config.CONTROLLERS)
+            raise ValueError(f"--controller must be one of {known}, got {self.controller!r}")
+        if not 50.0 <= self.world_rate_hz <= 2000.0:
+            raise ValueError(f"--world-rate must be in [50, 2000] Hz, got {self.world_rate_hz}")
+        for fault in self.faults:
+            if fault.car != F.ALL_CARS and fault.car >= self.cars:
+                raise ValueError(f"fault on car {fault.car}: the fleet has cars 0..{self.cars - 1}")
+
+
+def free_ports(count: int) -> list[int]:
+    """`count` distinct TCP ports free on 127.0.0.1 right now."""
+    socks = []
+    try:
+        for _ in range(count):
+            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def endpoint(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+def car_config_dict(car: int, options: FleetOptions, start_s_m: float, ports: list[int], device_paths: dict,
+                    fleet_name: str, run_dir: Path) -> dict[str, Any]:
+    """One car's config (the runtime's schema, validated by its own writer): ptys, endpoints, controller, start."""
+    peers = {"inject_seed": options.seed * 1000 + car, **F.link_settings(options.faults, car)}
+    data: dict[str, Any] = {
+        "car": {"id": car, "fleet": fleet_name, "track": "testbed", "params": "toy", "start_s_m": float(start_s_m)},
+        "devices": device_paths,
+        "zenoh": {
+            "listen": [endpoint(ports[car])],
+            "connect": [endpoint(p) for i, p in enumerate(ports[: options.cars]) if i != car],
+            "multicast": False,
+        },
+        "peers": peers,
+        "policy": {"controller": options.controller},
+        "record": {"enabled": options.record, "directory": str((run_dir / "logs").resolve())},
+    }
+    if options.controller == "policy":
+        data["policy"]["path"] = str(Path(options.policy_path).resolve())
+    if options.target_speed_mps is not None:
+        data["car"]["target_speed_mps"] = float(options.target_speed_mps)
+    return data
+
+
+def motor_calibration(cfg: car_config.CarConfig) -> MotorCalibration:
+    """The Maestro mapping the emulated car honours: exactly the one its config tells the runtime."""
+
+    def cal(s: car_config.ServoCalibration) -> maestro.Calibration:
+        return maestro.Calibration(s.channel, s.neutral_us, s.us_per_unit, s.min_us, s.max_us)
+
+    return MotorCalibration(steering=cal(cfg.calibration.steering), throttle=cal(cfg.calibration.throttle))
+
+
+def _pdeathsig_hook() -> Callable[[], None] | None:
+    """A preexec hook making the child die with SIGTERM when the launcher dies (Linux), or None elsewhere.
+
+    libc is resolved here in the parent, so the child only calls a function pointer between fork and exec
+    (the runtimes are started before the launcher opens Zenoh, while it has no busy threads).
+    """
+    try:
+        prctl = ctypes.CDLL("libc.so.6", use_errno=True).prctl
+    except OSError:
+        return None
+
+    def hook() -> None:
+        prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+    return hook
+
+
+def vehicle_command() -> list[str]:
+    """The `marlcc-vehicle` console script of this environment (or the module, if the script is missing)."""
+    script = Path(sys.executable).parent / "marlcc-vehicle"
+    return [str(script)] if script.exists() else [sys.executable, "-m", "marlcc.vehicle.cli"]
+
+
+@dataclass
+class ProcStats:
+    """CPU and memory of one process, read from /proc (Linux)."""
+
+    pid: int
+    cpu_s_start: float = 0.0
+    cpu_s_end: float = 0.0
+    rss_peak_mb: float = 0.0
+
+    def sample(self) -> None:
+        try:
+            with open(f"/proc/{self.pid}/stat") as fh:
+                parts = fh.read().rsplit(")", 1)[1].split()
+            ticks = os.sysconf("SC_CLK_TCK")
+            self.cpu_s_end = (int(parts[11]) + int(parts[12])) / ticks
+            with open(f"/proc/{self.pid}/status") as fh:
+                for line in fh:
+                    if line.startswith("VmRSS:"):
+                        self.rss_peak_mb = max(self.rss_peak_mb, int(line.split()[1]) / 1024.0)
+        except (OSError, IndexError, ValueError):
+            pass
+
+
+class Monitor:
+    """The launcher's Zenoh session: status and belief of every car into ring buffers (callbacks only append)."""
+
+    def __init__(self, fleet_name: str, listen_port: int, car_ports: list[int]) -> None:
+        import zenoh  # the launcher's only Zenoh use; imported here so the world runs without it
+
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"peer"')
+        conf.insert_json5("listen/endpoints", json.dumps([endpoint(listen_port)]))
+        conf.insert_json5("connect/endpoints", json.dumps([endpoint(p) for p in car_ports]))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        self.fleet = fleet_name
+        self.status: deque[tuple[float, str, bytes]] = deque(maxlen=4096)
+        self.beliefs: deque[tuple[float, str, bytes]] = deque(maxlen=65536)
+        self._session = zenoh.open(conf)
+        self._subs = [
+            self._session.declare_subscriber(topics.STATUS.subscription(fleet_name), self._on(self.status)),
+            self._session.declare_subscriber(topics.BELIEF.subscription(fleet_name), self._on(self.beliefs)),
+        ]
+
+    @staticmethod
+    def _on(buffer: deque) -> Callable[[Any], None]:
+        def callback(sample: Any) -> None:
+            buffer.append((time.time(), str(sample.key_expr), sample.payload.to_bytes()))
+        return callback
+
+    def drain(self, buffer: deque) -> list[tuple[float, str, bytes]]:
+        out = []
+        while buffer:
+            out.append(buffer.popleft())
+        return out
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+        self._session.close()
+
+
+@dataclass
+class CarRecord:
+    """What the launcher learnt about one car from the outside (process, status, beliefs)."""
+
+    car: int
+    status: dict = field(default_factory=dict)
+    """Latest status JSON the car published."""
+    status_count: int = 0
+    last_status_s: float | None = None
+    """Monotonic time of the latest status."""
+    beliefs: list[tuple[float, float, np.ndarray, np.ndarray, int]] = field(default_factory=list)
+    """(receive wall time, stamp, mean [5], cov [5, 5], seq) of every belief the monitor heard."""
+    bad_messages: int = 0
+    exit_code: int | None = None
+
+
+@dataclass
+class FleetResult:
+    """Everything the report is built from."""
+
+    options: FleetOptions
+    world: World
+    cars: list[CarRecord]
+    proc_stats: list[ProcStats]
+    ready_wall_s: float | None
+    """Wall time when every car was up (driving starts counting)."""
+    ready_index: int
+    """Index into the world's truth log at that moment."""
+    end_reason: str
+    exit_code: int
+    world_cpu_s: float
+    world_rss_peak_mb: float
+    overrun_steps: int
+    """World steps dropped because the loop fell behind real time."""
+    late_ticks: int
+    """Ticks that started more than one world period late."""
+    device_stats: dict
+
+
+class Fleet:
+    """Owns the world, the ptys, the monitor and the runtime processes; `with Fleet(...) as f: f.run()`."""
+
+    def __init__(self, options: FleetOptions, track: Track | None = None,
+                 on_view: Callable[[Fleet, float], None] | None = None) -> None:
+        self.options = options
+        self.track = track or testbed()
+        self.on_view = on_view
+        self.run_dir = options.run_dir
+        self.fleet_name = options.fleet_name or f"hil{os.getpid()}"
+        self.world = World(self.track, WorldConfig(cars=options.cars, seed=options.seed))
+        self.procs: list[subprocess.Popen] = []
+        self.proc_stats: list[ProcStats] = []
+        self.monitor: Monitor | None = None
+        self.records = [CarRecord(i) for i in range(options.cars)]
+        self.injectors: list[F.Injector] = []
+        self.ultrasonic: list[UltrasonicEmulator] = []
+        self.imu: list[ImuEmulator] = []
+        self.motors: list[MotorEmulator] = []
+        self._log_files: list[Any] = []
+        self._stop_signal: int | None = None
+
+    # ------------------------------------------------------------------------------------------ set-up
+
+    def _injector(self, car: int, device: str, width: int) -> F.Injector:
+        rng = np.random.default_rng([self.options.seed, car, len(self.injectors)])
+        inj = F.Injector([f for f in self.options.faults if f.applies_to(car, device)], device, width, rng)
+        self.injectors.append(inj)
+        return inj
+
+    def _build_devices(self) -> list[dict]:
+        n = self.options.cars
+        paths = []
+        for car in range(n):
+            phase = car / (n * sensors.ULTRASONIC_RATE_HZ)
+            us = UltrasonicEmulator(self.world, car, {
+                m: self._injector(car, f"ultrasonic.{m}", 1) for m in sensors.MOUNT_NAMES
+            }, phase_s=phase)
+            imu = ImuEmulator(self.world, car, self._injector(car, "imu", 9), phase_s=car / (n * sensors.IMU_RATE_HZ))
+            self.ultrasonic.append(us)
+            self.imu.append(imu)
+            paths.append({
+                "imu": imu.port.path,
+                "motor": "",  # filled once the motor port exists (below)
+                "ultrasonic": {m: p.path for m, p in us.ports.items()},
+            })
+        return paths
+
+    def start(self) -> None:
+        """Devices, configs, monitor, runtimes (raises on any start-up failure; `close` cleans up)."""
+        opts = self.options
+        if opts.controller == "policy" and not Path(opts.policy_path).is_file():
+            raise FileNotFoundError(f"--controller policy: model {opts.policy_path} not found "
+                                    "(train and export one, or use --controller cacc)")
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        ports = free_ports(opts.cars + 1)
+        device_paths = self._build_devices()
+        s0, _, _ = self.track.to_track(self.world.x[:, 0], self.world.x[:, 1], self.world.x[:, 2])
+        for car in range(opts.cars):
+            data = car_config_dict(car, opts, float(s0[car]), ports, device_paths[car], self.fleet_name, self.run_dir)
+            data["devices"]["motor"] = "/dev/null"  # placeholder for the schema check; replaced below
+            cfg = car_config.from_dict(data)
+            motor = MotorEmulator(self.world, car, motor_calibration(cfg), self._injector(car, "motor", 2),
+                                  timeout_s=opts.motor_timeout_s)
+            self.motors.append(motor)
+            data["devices"]["motor"] = motor.port.path
+            car_config.write_config(data, self.run_dir / f"car{car}.toml")
+        hook = _pdeathsig_hook()
+        for car in range(opts.cars if opts.spawn else 0):
+            log = open(self.run_dir / f"car{car}.log", "w")  # noqa: SIM115 (closed in close())
+            self._log_files.append(log)
+            proc = subprocess.Popen(
+                [*vehicle_command(), "--id", str(car), "--config", str(self.run_dir / f"car{car}.toml")],
+                stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                start_new_session=True, preexec_fn=hook,
+            )
+            self.procs.append(proc)
+            self.proc_stats.append(ProcStats(proc.pid))
+        self.monitor = Monitor(self.fleet_name, ports[opts.cars], ports[: opts.cars])
+
+    # ------------------------------------------------------------------------------------------ running
+
+    def _handle_signal(self, signum: int, _frame: Any) -> None:
+        self._stop_signal = signum
+
+    def _take_messages(self, now_mono: float) -> None:
+        assert self.monitor is not None
+        for _, key, payload in self.monitor.drain(self.monitor.status):
+            car = topics.STATUS.car_id(key, self.fleet_name)
+            if car is None or not 0 <= car < len(self.records):
+                continue
+            rec = self.records[car]
+            try:
+                rec.status = json.loads(payload.decode())
+            except (UnicodeDecodeError, json.JSONDecodeError):
+                rec.bad_messages += 1
+                continue
+            rec.status_count += 1
+            rec.last_status_s = now_mono
+        for received, key, payload in self.monitor.drain(self.monitor.beliefs):
+            car = topics.BELIEF.car_id(key, self.fleet_name)
+            if car is None or not 0 <= car < len(self.records):
+                continue
+            msg = belief_codec.decode(payload)
+            if not msg or msg.car_id != car:
+                self.records[car].bad_messages += 1
+                continue
+            self.records[car].beliefs.append((received, msg.stamp_s, msg.mean, msg.cov, msg.seq))
+
+    def _check_processes(self) -> str | None:
+        for car, proc in enumerate(self.procs):
+            code = proc.poll()
+            if code is not None:
+                self.records[car].exit_code = code
+                return f"car {car}: runtime exited with status {code} (see {self.run_dir / f'car{car}.log'})"
+        return None
+
+    def run(self) -> FleetResult:
+        """Play the world in real time until the duration has been driven, a car stops answering, or a signal."""
+        opts = self.options
+        dt = 1.0 / opts.world_rate_hz
+        previous = {s: signal.signal(s, self._handle_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+        start_mono = time.monotonic()
+        ready_mono: float | None = None
+        ready_wall: float | None = None
+        ready_index = 0
+        next_view = start_mono
+        steps_done = 0
+        overrun_steps = 0
+        late_ticks = 0
+        end_reason, exit_code = "duration", EXIT_OK
+        try:
+            while True:
+                now_mono = time.monotonic()
+                elapsed = now_mono - start_mono
+                due = int(elapsed / dt) - steps_done
+                if due > 4:  # far behind: drop the backlog rather than run the world fast
+                    overrun_steps += due - 1
+                    steps_done += due - 1
+                    due = 1
+                if due > 1:
+                    late_ticks += 1
+                wall = time.time()
+                for _ in range(max(0, due)):
+                    for motor in self.motors:
+                        motor.poll(elapsed)
+                    self.world.step(dt, wall)
+                    steps_done += 1
+                    for dev in (*self.imu, *self.ultrasonic):
+                        dev.poll(elapsed)
+                if self._stop_signal is not None:
+                    end_reason, exit_code = f"signal {signal.Signals(self._stop_signal).name}", EXIT_INTERRUPTED
+                    break
+                if now_mono >= next_view:
+                    next_view = now_mono + 0.5
+                    self._take_messages(now_mono)
+                    for st in self.proc_stats:
+                        st.sample()
+                    dead = self._check_processes()
+                    if dead:
+                        end_reason, exit_code = dead, EXIT_NOT_ANSWERING
+                        break
+                    if ready_mono is None and all(r.status_count for r in self.records):
+                        ready_mono, ready_wall, ready_index = now_mono, wall, self.world.truth.size
+                        for inj in self.injectors:
+                            inj.origin_s = elapsed
+                        for st in self.proc_stats:
+                            st.cpu_s_start = st.cpu_s_end
+                    if ready_mono is None and elapsed > opts.startup_timeout_s:
+                        silent = [r.car for r in self.records if not r.status_count]
+                        end_reason = f"cars {silent} published no status within {opts.startup_timeout_s:.0f} s"
+                        exit_code = EXIT_STARTUP
+                        break
+                    if ready_mono is not None:
+                        silent = [r.car for r in self.records
+                                  if r.last_status_s is not None and now_mono - r.last_status_s > opts.answer_timeout_s]
+                        if silent:
+                            end_reason = f"cars {silent} stopped answering (no status for {opts.answer_timeout_s} s)"
+                            exit_code = EXIT_NOT_ANSWERING
+                            break
+                        if now_mono - ready_mono >= opts.duration_s:
+                            break
+                    if self.on_view is not None:
+                        self.on_view(self, -1.0 if ready_mono is None else now_mono - ready_mono)
+                time.sleep(max(0.0, start_mono + (steps_done + 1) * dt - time.monotonic()))
+        finally:
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+        self._take_messages(time.monotonic())
+        for st in self.proc_stats:
+            st.sample()
+        if exit_code == EXIT_OK and self.world.collisions:
+            exit_code = EXIT_COLLISION
+        usage = resource.getrusage(resource.RUSAGE_SELF)
+        return FleetResult(
+            options=opts, world=self.world, cars=self.records, proc_stats=self.proc_stats,
+            ready_wall_s=ready_wall, ready_index=ready_index, end_reason=end_reason, exit_code=exit_code,
+            world_cpu_s=usage.ru_utime + usage.ru_stime, world_rss_peak_mb=usage.ru_maxrss / 1024.0,
+            overrun_steps=overrun_steps, late_ticks=late_ticks, device_stats=self.device_stats(),
+        )
+
+    def device_stats(self) -> dict:
+        """Per car: bytes and frames the emulated devices sent, motor commands and timeouts, faults applied."""
+        out = {}
+        for car in range(self.options.cars):
+            us, imu, motor = self.ultrasonic[car], self.imu[car], self.motors[car]
+            ports = [*us.ports.values(), imu.port]
+            out[car] = {
+                "ultrasonic_frames": us.frames_sent,
+                "imu_packets": imu.packets_sent,
+                "bytes_dropped_unread": sum(p.bytes_dropped for p in ports),
+                "motor_commands": motor.commands,
+                "motor_parse_errors": motor.parser.stats.checksum_errors + motor.parser.stats.bytes_skipped,
+                "motor_timeouts": motor.timeouts,
+                "faults_applied": {
+                    inj.device: dict(inj.applied) for inj in self.injectors
+                    if inj.applied and inj in (*us.injectors.values(), imu.injector, motor.injector)
+                },
+            }
+        return out
+
+    # ------------------------------------------------------------------------------------------ teardown
+
+    def close(self, grace_s: float = 5.0) -> None:
+        """Stop and reap every runtime (SIGTERM, then SIGKILL after `grace_s`), close Zenoh and the ptys."""
+        for proc in self.procs:
+            if proc.poll() is None:
+                try:
+                    proc.send_signal(signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+        deadline = time.monotonic() + grace_s
+        for car, proc in enumerate(self.procs):
+            try:
+                proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=5.0)
+            if self.records[car].exit_code is None:
+                self.records[car].exit_code = proc.returncode
+        if self.monitor is not None:
+            self.monitor.close()
+            self.monitor = None
+        for dev in (*self.ultrasonic, *self.imu, *self.motors):
+            for port in (dev.ports.values() if isinstance(dev, UltrasonicEmulator) else [dev.port]):
+                port.close()
+        for log in self._log_files:
+            log.close()
+
+    def __enter__(self) -> Fleet:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()

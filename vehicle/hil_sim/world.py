@@ -1,0 +1,283 @@
+"""The physics world of the HIL emulator: every car integrated with the shared model, vectorized.
+
+Pure state and maths, no clock and no I/O: the fleet loop calls `World.step(dt)` at the world rate
+(200 Hz by default) and reads sensor values from it for the device emulators. Every car has its own
+randomized parameters (`shared.model.randomize`), IMU biases and Maestro calibration. Contacts are
+found geometrically: footprint edges (`shared.sensors.box_edges`) against the track walls and against
+every other car's footprint. A car in contact stops where it is (the model has no contact dynamics);
+the event is counted. Ground truth of every step goes to a `TruthLog`; nothing here talks to a runtime.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from marlcc.shared import model, sensors
+from marlcc.shared.estimation import wall_segments
+from marlcc.shared.track import Track
+from marlcc.shared.xp import wrap_angle
+
+IMU_ACCEL_BIAS_STD_MPS2 = 0.02
+"""1-sigma turn-on accelerometer bias drawn per car and axis (not in shared.sensors: only the emulator draws it)."""
+ULTRASONIC_DROPOUT = 0.02
+"""Probability that one ultrasonic reading is missing (no frame at all)."""
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """What the world is made of; fixed for a run."""
+
+    cars: int = 5
+    """Number of cars on the track."""
+    seed: int = 0
+    """Seed of every random draw (parameters, biases, noise, dropouts)."""
+    params: model.VehicleParams = model.TOY_CAR
+    """Nominal car; each car is drawn around it with `randomization`."""
+    randomization: model.Randomization = field(default_factory=model.Randomization)
+    """Spreads of friction, actuator lag and wheelbase across cars."""
+    rays_per_beam: int = 3
+    """Rays cast across each ultrasonic cone (centre and both edges)."""
+    range_noise_m: float = sensors.ULTRASONIC_NOISE_M
+    """1-sigma ultrasonic range noise."""
+    range_dropout: float = ULTRASONIC_DROPOUT
+    """Probability that an ultrasonic reading is missing."""
+    accel_noise_mps2: float = sensors.IMU_ACCEL_NOISE_MPS2
+    """1-sigma accelerometer white noise per axis."""
+    gyro_noise_radps: float = sensors.IMU_GYRO_NOISE_RADPS
+    """1-sigma gyro white noise per axis."""
+    gyro_bias_std_radps: float = sensors.IMU_GYRO_BIAS_RADPS
+    """1-sigma turn-on gyro bias per car and axis."""
+    accel_bias_std_mps2: float = IMU_ACCEL_BIAS_STD_MPS2
+    """1-sigma turn-on accelerometer bias per car and axis."""
+
+    def __post_init__(self) -> None:
+        if self.cars < 1:
+            raise ValueError(f"cars must be >= 1, got {self.cars}")
+        if not 0.0 <= self.range_dropout < 1.0:
+            raise ValueError(f"range_dropout must be in [0, 1), got {self.range_dropout}")
+        if self.rays_per_beam < 1:
+            raise ValueError(f"rays_per_beam must be >= 1, got {self.rays_per_beam}")
+
+
+@dataclass(frozen=True)
+class ImuReading:
+    """What one car's IMU measures at an instant, SI, sensor axes = body axes (x forward, y left, z up)."""
+
+    accel_mps2: np.ndarray
+    """[3] specific force: body acceleration of the reference point plus gravity on +z."""
+    gyro_radps: np.ndarray
+    """[3] angular rate."""
+    angles_rad: np.ndarray
+    """[3] roll, pitch, yaw; yaw is relative to the heading at power-on and drifts with the gyro bias
+    (a 6-axis part has no absolute heading)."""
+
+
+def start_positions(track: Track, cars: int, candidates: int = 200) -> np.ndarray:
+    """Evenly spaced along-track positions [cars], phased to keep every car farthest from the crossings."""
+    spacing = track.length_m / cars
+    conflicts = np.array([s for pair in track.conflict_points for s in pair])
+    phases = np.linspace(0.0, spacing, candidates, endpoint=False)
+    s = phases[:, None] + spacing * np.arange(cars)[None, :]
+    if conflicts.size == 0:
+        return s[0]
+    lap = track.length_m
+    dist = np.abs((s[:, :, None] - conflicts[None, None, :] + 0.5 * lap) % lap - 0.5 * lap)
+    return s[int(np.argmax(dist.min(axis=(1, 2))))]
+
+
+def segments_intersect(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Whether segments a [..., 4] and b [..., 4] (x1, y1, x2, y2) cross or touch; broadcasts."""
+    ax, ay, bx, by = (a[..., i] for i in range(4))
+    cx, cy, dx, dy = (b[..., i] for i in range(4))
+
+    def orient(px, py, qx, qy, rx, ry):
+        return (qx - px) * (ry - py) - (qy - py) * (rx - px)
+
+    o1 = orient(ax, ay, bx, by, cx, cy)
+    o2 = orient(ax, ay, bx, by, dx, dy)
+    o3 = orient(cx, cy, dx, dy, ax, ay)
+    o4 = orient(cx, cy, dx, dy, bx, by)
+    return (o1 * o2 <= 0.0) & (o3 * o4 <= 0.0)
+
+
+def footprints(x: np.ndarray, p: model.VehicleParams) -> np.ndarray:
+    """Footprint edges of every car, [N, 4 edges, 4] as (x1, y1, x2, y2)."""
+    return np.stack(sensors.box_edges(x[:, 0], x[:, 1], x[:, 2], p.length_m, p.width_m), axis=-1)
+
+
+def contacts(edges: np.ndarray, walls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(wall contact [N] bool, car-car contact [N, N] bool, symmetric, false diagonal) of footprints.
+
+    Footprints overlap only through crossing edges here: at 200 Hz a car moves ~1 cm per step, far
+    less than a footprint, so one car cannot pass wholly inside another between two checks. Only
+    pairs whose bounding circles can touch are tested (the hot path of the world step).
+    """
+    n = edges.shape[0]
+    centre = edges[:, :, :2].mean(axis=1)  # [N, 2] corners' mean
+    radius = np.linalg.norm(edges[:, :, :2] - centre[:, None, :], axis=-1).max(axis=1)  # [N]
+    wall_mid = 0.5 * (walls[:, :2] + walls[:, 2:])
+    wall_half = 0.5 * np.linalg.norm(walls[:, 2:] - walls[:, :2], axis=-1)
+    near = np.linalg.norm(centre[:, None, :] - wall_mid[None, :, :], axis=-1) <= radius[:, None] + wall_half[None, :]
+    wall = np.zeros(n, dtype=bool)
+    car_idx, wall_idx = np.nonzero(near)
+    if car_idx.size:
+        hit = segments_intersect(edges[car_idx], walls[wall_idx][:, None, :]).any(axis=1)
+        np.logical_or.at(wall, car_idx, hit)
+    pair = np.zeros((n, n), dtype=bool)
+    close = np.linalg.norm(centre[:, None, :] - centre[None, :, :], axis=-1) <= radius[:, None] + radius[None, :]
+    i_idx, j_idx = np.nonzero(np.triu(close, 1))
+    if i_idx.size:
+        hit = segments_intersect(edges[i_idx][:, :, None, :], edges[j_idx][:, None, :, :]).any(axis=(1, 2))
+        pair[i_idx, j_idx] = hit
+        pair |= pair.T
+    return wall, pair
+
+
+class TruthLog:
+    """Ground truth of every world step, kept in growing blocks (no per-step Python lists of arrays)."""
+
+    def __init__(self, cars: int, block: int = 4096) -> None:
+        self._cars = cars
+        self._block = block
+        self._t = np.zeros(block)
+        self._wall_t = np.zeros(block)
+        self._x = np.zeros((block, cars, model.STATE_DIM))
+        self._u = np.zeros((block, cars, model.CONTROL_DIM))
+        self.size = 0
+
+    def append(self, t: float, wall_t: float, x: np.ndarray, u: np.ndarray) -> None:
+        if self.size == self._t.shape[0]:
+            grow = self._t.shape[0] + self._block
+            self._t = np.resize(self._t, grow)
+            self._wall_t = np.resize(self._wall_t, grow)
+            self._x = np.resize(self._x, (grow, self._cars, model.STATE_DIM))
+            self._u = np.resize(self._u, (grow, self._cars, model.CONTROL_DIM))
+        i = self.size
+        self._t[i], self._wall_t[i], self._x[i], self._u[i] = t, wall_t, x, u
+        self.size += 1
+
+    @property
+    def t(self) -> np.ndarray:
+        """[T] world time, s."""
+        return self._t[: self.size]
+
+    @property
+    def wall_t(self) -> np.ndarray:
+        """[T] wall-clock time (time.time()) of each step: what the runtimes stamp their beliefs with."""
+        return self._wall_t[: self.size]
+
+    @property
+    def x(self) -> np.ndarray:
+        """[T, N, 5] world-frame state [px, py, psi, v, r]."""
+        return self._x[: self.size]
+
+    @property
+    def u(self) -> np.ndarray:
+        """[T, N, 2] command applied after actuator limits [v_cmd, kappa_cmd]."""
+        return self._u[: self.size]
+
+
+class World:
+    """N cars on a track, stepped together; the device emulators read sensors from it."""
+
+    def __init__(self, track: Track, config: WorldConfig) -> None:
+        self.track = track
+        self.config = config
+        n = config.cars
+        self.rng = np.random.default_rng(config.seed)
+        self.params = model.randomize(config.params, self.rng, (n,), config.randomization)
+        self.gyro_bias = self.rng.normal(0.0, config.gyro_bias_std_radps, size=(n, 3))
+        self.accel_bias = self.rng.normal(0.0, config.accel_bias_std_mps2, size=(n, 3))
+        s0 = start_positions(track, n)
+        px, py, heading = track.to_world(s0, np.zeros(n))
+        self.x = np.stack([px, py, heading, np.zeros(n), np.zeros(n)], axis=-1)
+        self.heading_at_power_on = heading.copy()
+        self.command = np.zeros((n, model.CONTROL_DIM))
+        """[N, 2] what each motor controller asks for: [speed set-point m/s, path curvature 1/m]."""
+        self.applied = np.zeros((n, model.CONTROL_DIM))
+        self.x_dot = np.zeros((n, model.STATE_DIM))
+        self.time_s = 0.0
+        self.stopped = np.zeros(n, dtype=bool)
+        """Cars halted by a contact."""
+        self.wall_contact = np.zeros(n, dtype=bool)
+        self.car_contact = np.zeros((n, n), dtype=bool)
+        self.collisions: list[dict] = []
+        """One entry per contact onset: time, kind ('wall' or 'car'), cars, position."""
+        self._walls = track.walls
+        self.truth = TruthLog(n)
+
+    @property
+    def cars(self) -> int:
+        return self.config.cars
+
+    def set_command(self, car: int, speed_mps: float, steering_rad: float) -> None:
+        """The motor controller's outputs: ESC speed set-point and front-wheel angle (servo end stops apply)."""
+        p = self.params
+        delta = float(np.clip(steering_rad, -p.max_steer_rad[car], p.max_steer_rad[car]))
+        self.command[car] = (speed_mps, model.curvature_from_steering(delta, p.wheelbase_m[car]))
+
+    def step(self, dt: float, wall_time_s: float = 0.0) -> None:
+        """Advance every car by dt (actuator and friction limits, RK4), detect contacts, log truth."""
+        u = model.limit_command(self.command, self.x[:, 3], self.params)
+        u[self.stopped] = 0.0
+        x_new = model.step_world(self.x, u, self.params, dt)
+        x_new[:, 2] = wrap_angle(x_new[:, 2])
+        x_new[self.stopped] = self.x[self.stopped]
+        x_new[self.stopped, 3:] = 0.0
+        self.x_dot = model.world_derivative(x_new, u, self.params)
+        self.x_dot[self.stopped] = 0.0
+        self.x, self.applied = x_new, u
+        self.time_s += dt
+        self._detect_contacts()
+        self.truth.append(self.time_s, wall_time_s, self.x, self.applied)
+
+    def _detect_contacts(self) -> None:
+        edges = footprints(self.x, self.params)
+        wall, pair = contacts(edges, self._walls)
+        for car in np.nonzero(wall & ~self.wall_contact)[0]:
+            self._record_contact("wall", [int(car)])
+        for i, j in zip(*np.nonzero(np.triu(pair & ~self.car_contact)), strict=True):
+            self._record_contact("car", [int(i), int(j)])
+        self.wall_contact, self.car_contact = wall, pair
+        self.stopped |= wall | pair.any(axis=1)
+
+    def _record_contact(self, kind: str, cars: list[int]) -> None:
+        self.collisions.append({
+            "time_s": round(self.time_s, 4),
+            "kind": kind,
+            "cars": cars,
+            "xy_m": [round(float(v), 3) for v in self.x[cars[0], :2]],
+            "speed_mps": [round(float(self.x[c, 3]), 3) for c in cars],
+        })
+
+    def imu(self, car: int) -> ImuReading:
+        """The IMU at the car's reference point: specific force with gravity on z, rates, angles; noise and bias."""
+        cfg = self.config
+        v, r = self.x[car, 3], self.x[car, 4]
+        v_dot, r_dot = self.x_dot[car, 3], self.x_dot[car, 4]
+        ell = self.params.ref_offset_m[car]
+        # Acceleration of a point at distance ell ahead of the rear axle (as shared.estimation.hx_imu).
+        accel = np.array([v_dot - ell * r * r, v * r + ell * r_dot, model.GRAVITY_MPS2])
+        accel += self.accel_bias[car] + self.rng.normal(0.0, cfg.accel_noise_mps2, 3)
+        gyro = np.array([0.0, 0.0, r]) + self.gyro_bias[car] + self.rng.normal(0.0, cfg.gyro_noise_radps, 3)
+        yaw = wrap_angle(self.x[car, 2] - self.heading_at_power_on[car] + self.gyro_bias[car, 2] * self.time_s)
+        angles = np.array([0.0, 0.0, yaw]) + self.rng.normal(0.0, math.radians(0.05), 3)
+        return ImuReading(accel, gyro, angles)
+
+    def ranges(self, car: int, mounts: tuple[sensors.Mount, ...] = sensors.MOUNTS) -> np.ndarray:
+        """Ultrasonic ranges [B] of one car, m: walls and the other cars' footprints, noise, NaN on dropout."""
+        cfg = self.config
+        edges = footprints(self.x, self.params)
+        others = np.delete(edges, car, axis=0).reshape(-1, 4)
+        segments = np.vstack([self._walls, others])
+        x, y, psi = self.x[car, 0], self.x[car, 1], self.x[car, 2]
+        ox, oy, ang = sensors.beam_origins(np.array([x]), np.array([y]), np.array([psi]), mounts)
+        true = sensors.cast_ranges(ox[0], oy[0], ang[0], wall_segments(segments), cfg.rays_per_beam)
+        noisy = true + self.rng.normal(0.0, cfg.range_noise_m, true.shape)
+        noisy = np.where(true >= sensors.ULTRASONIC_MAX_M, sensors.ULTRASONIC_MAX_M,
+                         np.clip(noisy, sensors.ULTRASONIC_MIN_M, sensors.ULTRASONIC_MAX_M))
+        noisy[self.rng.random(true.shape) < cfg.range_dropout] = np.nan
+        return noisy

@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 
+from marlcc.trainer import evaluate
 from marlcc.trainer.algos import ppo
 from marlcc.trainer.env_api import Observation, StepResult
 
@@ -72,11 +73,13 @@ class LinePlatoon:
         reward = self._local_reward(self.z)
         self.t += 1
         done = self.t >= self.horizon
+        info = {"collisions": (self.z[..., 2].abs() > 1.5).any(-1).float(),
+                "final_steps": torch.full((self.num_envs,), 40.0),
+                "spacing_error": self.z[..., 0].clone(), "lateral_offset": self.z[..., 2].clone()}
         if done.any():
             self.z[done] = self._fresh(int(done.sum()))
             self.t[done] = 0
         o = self._observe()
-        info = {"collisions": torch.zeros(self.num_envs), "final_steps": torch.full((self.num_envs,), 40.0)}
         return StepResult(o.obs, o.state, reward, reward.sum(-1), done, info)
 
 
@@ -175,3 +178,25 @@ def test_short_training_improves_the_return(algorithm):
         assert math.isfinite(stats["policy_loss"]) and math.isfinite(stats["value_loss"])
     first, last = sum(returns[:2]) / 2, sum(returns[-2:]) / 2
     assert last > first + 0.25 * abs(first), returns
+
+
+def test_evaluation_metrics_follow_the_episode():
+    env = LinePlatoon(num_envs=2, num_agents=3, seed=2)
+    zero = evaluate.actor_policy(lambda obs: torch.zeros(*obs.shape[:-1], 2), env.action_scale)
+    # replay the same episodes by hand for the reference figures
+    ref = LinePlatoon(num_envs=2, num_agents=3, seed=2)
+    ref.reset(seed=4)
+    spacing, ret = [], torch.zeros(2)
+    for _ in range(ref.horizon):
+        r = ref.step(torch.zeros(2, 3, 2))
+        spacing.append(r.info["spacing_error"])
+        ret += r.team_reward
+    episodes = evaluate.run_episodes(env, zero, episodes=2, seed=4)
+    assert len(episodes) == 2 and all(ep["steps"] == 40 for ep in episodes)
+    rms = torch.stack(spacing).pow(2).mean((0, 2)).sqrt()
+    assert sorted(ep["spacing_error_rms_m"] for ep in episodes) == pytest.approx(sorted(rms.tolist()), rel=1e-6)
+    assert sorted(ep["return"] for ep in episodes) == pytest.approx(sorted(ret.tolist()), rel=1e-5)
+    agg = evaluate.aggregate(episodes)
+    assert agg["episodes"] == 2 and agg["collision_free_episodes"] == sum(ep["collisions"] == 0 for ep in episodes)
+    assert agg["final_steps"]["mean"] == 40.0
+    assert "lane_deviation_max_m" in agg and "string_stability_max_gain" in agg

@@ -1,0 +1,122 @@
+"""MARL-CC vs MAPPO vs IPPO vs the CACC baseline, several seeds at equal environment frames.
+
+    .venv/bin/python bench/compare_algorithms.py --budget 200000 --seeds 1 2 3 --runs-root runs/compare \
+        --json runs/compare/table.json --png runs/compare/curves.png
+
+Each (scenario, algorithm, seed) is trained with `marlcc-train train` into `<runs-root>/<name>/`
+(a finished run is reused, an unfinished one resumed), then its deterministic actor is evaluated on
+`--eval-episodes` episodes with evaluation seeds distinct from training. CACC is evaluated only.
+Columns: final evaluation return, episodes to 95 % of the run's improvement (first iteration whose
+training return reaches initial + 0.95 (best - initial)), collisions per episode, spacing-error RMS;
+mean +- std over seeds. The defaults are a smoke run (< 3 min); the figures need a real budget.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import pathlib
+import statistics
+
+import numpy as np
+import torch
+
+from marlcc.trainer import cli, evaluate, plots
+from marlcc.trainer.algos import ppo
+
+
+def episodes_to_95(csv_path: pathlib.Path) -> float | None:
+    rows = list(csv.DictReader(csv_path.open()))
+    pts = [(int(r["episodes"]), float(r["episode_return"])) for r in rows if r["episode_return"] not in ("", "nan")]
+    if len(pts) < 2:
+        return None
+    cum = np.cumsum([int(r["episodes"]) for r in rows])
+    idx = [i for i, r in enumerate(rows) if r["episode_return"] not in ("", "nan")]
+    ret = np.array([p[1] for p in pts])
+    target = ret[0] + 0.95 * (ret.max() - ret[0])
+    first = int(np.argmax(ret >= target))
+    return float(cum[idx[first]])
+
+
+def train_run(scenario: str, algorithm: str, seed: int, a: argparse.Namespace) -> pathlib.Path:
+    args = ppo.Args(scenario=scenario, algorithm=algorithm, seed=seed, total_env_steps=a.budget,
+                    num_envs=a.envs, num_steps=a.steps)
+    run_dir = a.runs_root / args.run_name
+    ckpt = run_dir / "checkpoint.pt"
+    if ckpt.exists() and torch.load(ckpt, weights_only=False)["iteration"] >= args.num_iterations:
+        return run_dir
+    argv = ["train", "--scenario", scenario, "--algorithm", algorithm, "--seed", str(seed), "--budget",
+            str(a.budget), "--num-envs", str(a.envs), "--num-steps", str(a.steps), "--run-dir", str(run_dir),
+            "--no-tensorboard", "--quiet"]
+    cli.main(argv + (["--resume"] if ckpt.exists() else []))
+    return run_dir
+
+
+def evaluate_env(scenario: str, a: argparse.Namespace, seed: int):
+    args = ppo.Args(scenario=scenario, num_envs=a.eval_envs, num_steps=1, total_env_steps=a.eval_envs, seed=seed)
+    return ppo.make_env(args)
+
+
+def summary(values: list[float | None]) -> dict[str, float | None]:
+    vals = [v for v in values if v is not None]
+    if not vals:
+        return {"mean": None, "std": None}
+    return {"mean": statistics.fmean(vals), "std": statistics.stdev(vals) if len(vals) > 1 else 0.0}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scenarios", nargs="+", default=["testbed", "ring"])
+    p.add_argument("--algorithms", nargs="+", default=["marlcc", "mappo", "ippo"])
+    p.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    p.add_argument("--budget", type=int, default=4096, help="environment frames per run")
+    p.add_argument("--envs", type=int, default=32)
+    p.add_argument("--steps", type=int, default=64)
+    p.add_argument("--eval-episodes", type=int, default=4)
+    p.add_argument("--eval-envs", type=int, default=4)
+    p.add_argument("--runs-root", type=pathlib.Path, default=pathlib.Path("runs/compare"))
+    p.add_argument("--json", type=pathlib.Path)
+    p.add_argument("--png", type=pathlib.Path)
+    a = p.parse_args()
+    rows, csvs = [], []
+    keys = ("return", "episodes_to_95", "collisions_per_episode", "spacing_error_rms_m")
+    for scenario in a.scenarios:
+        for method in [*a.algorithms, "cacc"]:
+            per_seed = []
+            for seed in a.seeds:
+                env = evaluate_env(scenario, a, 10_000 + seed)
+                if method == "cacc":
+                    policy, to_95 = evaluate.controller_policy(env, "cacc"), None
+                else:
+                    run_dir = train_run(scenario, method, seed, a)
+                    csvs.append(run_dir / "progress.csv")
+                    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+                    policy = evaluate.actor_policy(ppo.actor_from_checkpoint(ckpt), env.action_scale)
+                    to_95 = episodes_to_95(run_dir / "progress.csv")
+                agg = evaluate.aggregate(evaluate.run_episodes(env, policy, a.eval_episodes, 10_000 + seed))
+                per_seed.append({"seed": seed, "return": agg["return"]["mean"],
+                                 "collisions_per_episode": agg["collisions"]["mean"],
+                                 "spacing_error_rms_m": (agg.get("spacing_error_rms_m") or {}).get("mean"),
+                                 "episodes_to_95": to_95})
+            rows.append({"scenario": scenario, "method": method, "seeds": per_seed,
+                         **{k: summary([s[k] for s in per_seed]) for k in keys}})
+
+    def fmt(s: dict[str, float | None], digits: int = 2) -> str:
+        return "n/a" if s["mean"] is None else f"{s['mean']:.{digits}f} +- {s['std']:.{digits}f}"
+
+    print(f"\n{a.budget:,} frames per run, seeds {a.seeds}, {a.eval_episodes} evaluation episodes per seed")
+    print(f"{'scenario':<9}{'method':<8}{'return':>22}{'episodes to 95%':>22}{'collisions/ep':>18}"
+          f"{'spacing RMS m':>18}")
+    for r in rows:
+        print(f"{r['scenario']:<9}{r['method']:<8}{fmt(r['return']):>22}{fmt(r['episodes_to_95'], 0):>22}"
+              f"{fmt(r['collisions_per_episode']):>18}{fmt(r['spacing_error_rms_m'], 3):>18}")
+    if a.png:
+        plots.plot_curves(csvs, a.png, title=f"{a.budget:,} frames, {len(a.seeds)} seeds")
+    if a.json:
+        a.json.parent.mkdir(parents=True, exist_ok=True)
+        a.json.write_text(json.dumps({"budget": a.budget, "seeds": a.seeds, "rows": rows}, indent=2))
+
+
+if __name__ == "__main__":
+    main()

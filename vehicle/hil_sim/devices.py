@@ -231,8 +231,11 @@ class MotorEmulator:
         if timed_out and not self._timed_out and self.last_command_s is not None:
             self.timeouts += 1
         self._timed_out = timed_out
-        if timed_out or "off" in self.injector.active(now):
+        active = self.injector.active(now)
+        if timed_out or "off" in active:
             self.output = np.zeros(2)
+            return
+        if "stuck" in active:  # the outputs freeze where they were at the onset
             return
         out = self.injector.transform(now, self.commanded.copy())
         if out is not None:  # None: a slow or intermittent controller holds its last output

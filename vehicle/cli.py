@@ -1,15 +1,27 @@
-"""`marlcc-vehicle`: the runtime of one car."""
+"""`marlcc-vehicle`: the runtime of one car.
+
+    marlcc-vehicle --id 3 --config car.toml          run the car (SIGTERM/SIGINT: neutral, close log, exit 0)
+    marlcc-vehicle --config car.toml --check         validate config, open the devices, load the model, exit
+    marlcc-vehicle probe /dev/ttyUSB0 --device imu   print live parsed readings of one device
+    marlcc-vehicle replay logs/car3-....mcap         re-run estimator and controller on a log, report differences
+"""
 
 from __future__ import annotations
 
 import argparse
+import logging
+import signal
 import sys
+import threading
+import time
+from pathlib import Path
 
 COMMANDS = {
     "run": "run the car's control loop (the default: `marlcc-vehicle --id 3 [--config car.toml]`)",
     "probe": "print live parsed readings of one serial device (bench work on a real car)",
     "replay": "re-run estimator and controller on a recorded log and report differences",
 }
+DEFAULT_CONFIG = "car.toml"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -18,17 +30,170 @@ def build_parser() -> argparse.ArgumentParser:
         description="Runtime of one connected car: reads ultrasonic and IMU devices over serial, fuses them "
         "in a UKF, exchanges beliefs with peers over Zenoh, runs the ONNX policy and drives the motor "
         "controller through feedback linearization and a safety guard.",
-        epilog="commands:\n" + "\n".join(f"  {k:<8} {v}" for k, v in COMMANDS.items()),
+        epilog="commands:\n" + "\n".join(f"  {k:<8} {v}" for k, v in COMMANDS.items())
+        + "\n\n`marlcc-vehicle probe --help` and `marlcc-vehicle replay --help` give their options.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("command", nargs="?", choices=sorted(COMMANDS), default="run")
+    parser.add_argument("command", nargs="?", choices=["run"], default="run", help="run (default)")
+    parser.add_argument("--id", type=int, default=None, help="car id (overrides car.id of the config)")
+    parser.add_argument("--config", default=DEFAULT_CONFIG, help=f"TOML config (default ./{DEFAULT_CONFIG})")
+    parser.add_argument("--controller", choices=["policy", "cacc"], default=None,
+                        help="override policy.controller: cacc = classical CACC + lane keeping + FCFS crossing")
+    parser.add_argument("--check", action="store_true", help="validate config, devices and model, then exit")
+    parser.add_argument("--log", default=None, help="log file path (default: record.directory/car<id>-<time>.mcap)")
+    parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds (tests, bench)")
+    parser.add_argument("-v", "--verbose", action="store_true")
     return parser
 
 
+def probe_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="marlcc-vehicle probe", description=COMMANDS["probe"])
+    p.add_argument("port")
+    p.add_argument("--device", choices=["imu", "ultrasonic"], required=True)
+    p.add_argument("--baud", type=int, default=None)
+    p.add_argument("--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
+    return p
+
+
+def replay_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="marlcc-vehicle replay", description=COMMANDS["replay"])
+    p.add_argument("log")
+    p.add_argument("--policy", default=None, help="model to use instead of the recorded policy.path")
+    p.add_argument("--json", default=None, help="write the report as JSON here")
+    return p
+
+
+def _load(args: argparse.Namespace):
+    from marlcc.vehicle.config import ConfigError, load_config
+
+    try:
+        return load_config(args.config, car_id=args.id, controller=args.controller)
+    except ConfigError as exc:
+        print(f"marlcc-vehicle: bad config: {exc}", file=sys.stderr)
+        return None
+
+
+def check(cfg) -> int:
+    """Open every device once and load the model; one line per item."""
+    from marlcc.vehicle.drivers.serial_port import open_port
+    from marlcc.vehicle.policy import OnnxPolicy, PolicyError
+
+    ok = True
+    d = cfg.devices
+    ports = [("imu", d.imu, d.imu_baud), ("motor", d.motor, d.motor_baud)]
+    ports += [(f"ultrasonic.{m}", p, d.ultrasonic_baud) for m, p in d.ultrasonic.items()]
+    print(f"config: ok (car {cfg.car.id}, fleet {cfg.car.fleet}, map {cfg.car.track}, "
+          f"controller {cfg.policy.controller})")
+    for name, port, baud in ports:
+        try:
+            open_port(port, baud, 0.05).close()
+            print(f"device {name}: ok ({port})")
+        except Exception as exc:  # report every failing device, not just the first
+            ok = False
+            print(f"device {name}: FAILED to open {port}: {exc}")
+    if cfg.policy.controller == "policy":
+        try:
+            policy = OnnxPolicy(cfg.policy.path)
+            print(f"policy: ok ({cfg.policy.path}, action scale {policy.action_scale.tolist()})")
+        except PolicyError as exc:
+            ok = False
+            print(f"policy: FAILED: {exc}")
+    return 0 if ok else 1
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = _load(args)
+    if cfg is None:
+        return 2
+    if args.check:
+        return check(cfg)
+    from marlcc.vehicle.policy import PolicyError
+    from marlcc.vehicle.runtime import Runtime
+
+    try:
+        runtime = Runtime(cfg, args.log)
+    except PolicyError as exc:
+        print(f"marlcc-vehicle: {exc}", file=sys.stderr)
+        return 2
+
+    def stop(signum, _frame) -> None:
+        runtime.stop_event.set()
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    runtime.open()
+    log_path = runtime.recorder.path if runtime.recorder else "off"
+    logging.getLogger("marlcc.vehicle").info("car %d: %s at %.0f Hz, log %s", cfg.car.id, cfg.policy.controller,
+                                             cfg.loop.rate_hz, log_path)
+    if args.duration is not None:
+        timer = threading.Timer(args.duration, runtime.stop_event.set)
+        timer.daemon = True
+        timer.start()
+    try:
+        runtime.run()
+    finally:
+        runtime.close()
+    return 0
+
+
+def probe(argv: list[str]) -> int:
+    args = probe_parser().parse_args(argv)
+    from marlcc.vehicle.drivers import imu, ultrasonic
+
+    if args.device == "imu":
+        port = imu.ImuPort(args.port, args.baud or imu.BAUD)
+        names = {imu.TYPE_ACCEL: "accel m/s^2", imu.TYPE_GYRO: "gyro rad/s", imu.TYPE_ANGLES: "angles rad"}
+
+        def show(item) -> str:
+            return f"{names[item.kind]:<12} " + " ".join(f"{v:+9.4f}" for v in item.values) + f"  extra {item.extra}"
+    else:
+        port = ultrasonic.UltrasonicPort(args.port, args.baud or ultrasonic.BAUD)
+
+        def show(item) -> str:
+            return f"range {item:5d} mm"
+
+    stop = {"now": False}
+    signal.signal(signal.SIGINT, lambda *_: stop.update(now=True))
+    signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
+    port.start()
+    start = time.monotonic()
+    try:
+        while not stop["now"] and (args.seconds is None or time.monotonic() - start < args.seconds):
+            for t, item in port.drain():
+                print(f"{t - start:9.3f}  {show(item)}", flush=True)
+            time.sleep(0.02)
+    finally:
+        port.stop()
+    h = port.health()
+    print(f"frames {h.frames}, checksum errors {h.checksum_errors}, bytes skipped {h.bytes_skipped}, "
+          f"reconnects {h.reconnects}, connected {h.connected}")
+    return 0
+
+
+def replay(argv: list[str]) -> int:
+    args = replay_parser().parse_args(argv)
+    from marlcc.vehicle.replay import format_report, replay_log
+
+    report = replay_log(args.log, policy_path=args.policy)
+    print(format_report(report))
+    if args.json:
+        import json
+
+        Path(args.json).write_text(json.dumps(report, indent=2))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
-    build_parser().parse_args(argv)
-    print("marlcc-vehicle: not implemented yet (see the vehicle runtime issue)", file=sys.stderr)
-    return 2
+    argv = list(sys.argv[1:] if argv is None else argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if argv and argv[0] == "probe":
+        return probe(argv[1:])
+    if argv and argv[0] == "replay":
+        return replay(argv[1:])
+    args = build_parser().parse_args(argv)
+    if args.verbose:
+        logging.getLogger().setLevel(logging.DEBUG)
+    return run(args)
 
 
 if __name__ == "__main__":

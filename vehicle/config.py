@@ -161,9 +161,9 @@ class SafetySection:
     """Belief along- or cross-track std above this -> estimator invalid -> controlled stop."""
     stop_decel_mps2: float = 1.5
     """Deceleration of the controlled stop (speed set-point ramped down at this rate)."""
-    ttc_brake_s: float = 1.0
+    ttc_brake_s: float = 0.6
     """Time to collision with the car ahead below this -> brake to stop."""
-    min_gap_m: float = 0.15
+    min_gap_m: float = 0.12
     """Gap to anything ahead (range or belief) below this -> brake to stop."""
     max_speed_mps: float = 2.0
     """Speed set-point cap (also capped by the vehicle model's limit)."""

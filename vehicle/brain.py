@@ -1,0 +1,173 @@
+"""The car's decisions, without I/O: estimate -> fuse -> decide -> guard on plain inputs.
+
+`CarBrain` holds the estimator, the controller and the safety guard. The runtime feeds it what the
+drivers and peers gave this tick; `vehicle.replay` feeds it the same inputs from a log. Every input
+and output crosses as plain data (`Sample`, `Belief` messages, `Decision`), so the log holds all of it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from marlcc.shared import belief as belief_codec
+from marlcc.shared.model import curvature_from_steering
+from marlcc.vehicle import control, features
+from marlcc.vehicle.config import CarConfig
+from marlcc.vehicle.estimator import AheadCar, BeliefEstimator
+from marlcc.vehicle.peers import FusedNeighbour, fuse_neighbour
+from marlcc.vehicle.policy import OnnxPolicy
+from marlcc.vehicle.safety import SAME_OBJECT_M, GuardedCommand, GuardInputs, SafetyGuard
+
+
+@dataclass
+class Sample:
+    """What the devices gave since the previous tick (SI units, body axes)."""
+
+    imu_accel_xy: list[float] | None = None
+    """Mean body acceleration (x, y) of the packets since the previous tick, or None."""
+    imu_gyro_z: float | None = None
+    """Mean yaw rate of those packets, or None."""
+    ranges_new: dict[str, float] = field(default_factory=dict)
+    """Mount -> newest range that arrived since the previous tick."""
+    ranges_fresh: dict[str, float] = field(default_factory=dict)
+    """Mount -> latest range not older than safety.ranges_stale_s."""
+    imu_age_s: float = math.inf
+    ranges_age_s: float = math.inf
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Sample:
+        ages = {k: (math.inf if d[k] in (None, "inf") else float(d[k])) for k in ("imu_age_s", "ranges_age_s")}
+        return cls(d["imu_accel_xy"], d["imu_gyro_z"], dict(d["ranges_new"]), dict(d["ranges_fresh"]), **ages)
+
+
+@dataclass(frozen=True)
+class Decision:
+    observation: np.ndarray | None
+    """The policy's input (None under the classical controller)."""
+    virtual: np.ndarray
+    """nu = (s'', d'') the controller asked for, m/s^2."""
+    command: np.ndarray
+    """u = [v_cmd, kappa_cmd] after feedback linearization and saturation."""
+    steering_rad: float
+    controller: str
+    """Which controller produced it: policy | cacc | cacc-fallback."""
+
+
+class CarBrain:
+    def __init__(self, cfg: CarConfig, policy: OnnxPolicy | None = None) -> None:
+        self.cfg = cfg
+        self.params = cfg.vehicle
+        self.track = cfg.track_map
+        self.lap_m = self.track.length_m if self.track.closed else None
+        c = cfg.car
+        z0 = np.array([c.start_s_m, c.start_d_m, 0.0, 0.0, 0.0])
+        P0 = np.diag([c.start_std_m**2, c.start_std_m**2, 0.1**2, 0.05**2, 0.05**2])
+        self.estimator = BeliefEstimator(self.params, self.track, z0, P0)
+        self.policy = policy
+        self.guard_state = SafetyGuard(cfg.safety, self.params)
+        self.applied = np.zeros(2)
+        """u = [v_cmd, kappa_cmd] applied since the last command (drives the prediction)."""
+        self.prev_virtual = np.zeros(2)
+        self.ahead: features.Ahead | None = None
+        self.fallbacks = 0
+
+    # ------------------------------------------------------------------ estimate
+    def estimate(self, dt: float, sample: Sample) -> None:
+        """UKF: predict under the applied command, then whatever sensors have new data (else predict only)."""
+        est = self.estimator
+        est.predict(dt, self.applied)
+        if sample.imu_accel_xy is not None and sample.imu_gyro_z is not None:
+            est.update_imu(np.asarray(sample.imu_accel_xy), sample.imu_gyro_z, self.applied)
+        if sample.ranges_new:
+            est.update_ranges(sample.ranges_new, self._ahead_for_estimator(dt))
+
+    def _ahead_for_estimator(self, dt: float) -> AheadCar | None:
+        a = self.ahead
+        if a is None:
+            return None
+        return AheadCar(a.car_id, a.s_m + a.speed_mps * dt, a.var_s_m2, a.speed_mps, a.accel_mps2)
+
+    def valid(self) -> bool:
+        return self.estimator.is_valid(self.cfg.safety.max_position_std_m)
+
+    def own_message(self, seq: int, wall_s: float) -> belief_codec.Belief:
+        est = self.estimator
+        return belief_codec.Belief(
+            car_id=self.cfg.car.id, seq=seq, stamp_s=wall_s, mean=est.mean, cov=est.cov,
+            path_id=self.cfg.car.path_id, valid=self.valid(), target_speed_mps=self.cfg.car.target_speed_mps,
+            accel_along_mps2=float(self.prev_virtual[0]), accel_lateral_mps2=float(self.prev_virtual[1]),
+        )
+
+    # ------------------------------------------------------------------ fuse
+    def fuse(self, peers: list[belief_codec.Belief], wall_s: float, sample: Sample) -> list[FusedNeighbour]:
+        """Age-compensate the neighbours' beliefs; the car ahead is fused (CI) with the front range that sees it."""
+        valid = [m for m in peers if m.valid]
+        fused = [fuse_neighbour(m, wall_s, lap_m=self.lap_m) for m in valid]
+        own = self.estimator.mean
+        ahead = features.find_ahead(own, fused, self.track, self.params)
+        front = sample.ranges_new.get("front")
+        if ahead is not None and front is not None and abs(front - ahead.gap_m) < SAME_OBJECT_M:
+            observed = (own[0] + self.params.length_m + front,
+                        self.estimator.cov[0, 0] + self.estimator.noise.range_std_m**2)
+            fused = [fuse_neighbour(m, wall_s, observed, self.lap_m) if m.car_id == ahead.car_id else f
+                     for m, f in zip(valid, fused, strict=True)]
+            ahead = features.find_ahead(own, fused, self.track, self.params)
+        self.ahead = ahead
+        return fused
+
+    # ------------------------------------------------------------------ decide
+    def observation(self, neighbours: list[FusedNeighbour], sample: Sample) -> np.ndarray:
+        est = self.estimator
+        return features.build_observation(est.mean, est.cov, sample.ranges_fresh, neighbours, self.track,
+                                          self.params, self.cfg.car.target_speed_mps, self.prev_virtual)
+
+    def classical(self, neighbours: list[FusedNeighbour]) -> np.ndarray:
+        own = self.estimator.mean
+        conflict = features.next_conflict(own, neighbours, self.track)
+        return control.cacc_virtual(own, self.ahead, conflict, self.cfg.car.target_speed_mps, self.cfg.car.id,
+                                    self.params, self.cfg.cacc)
+
+    def decide_virtual(
+        self, neighbours: list[FusedNeighbour], sample: Sample
+    ) -> tuple[np.ndarray | None, np.ndarray, str]:
+        """(observation, virtual control, controller name); the classical controller is the fallback."""
+        if self.policy is None:
+            return None, self.classical(neighbours), "cacc"
+        obs = self.observation(neighbours, sample)
+        nu = self.policy.virtual_control(obs) if np.all(np.isfinite(obs)) else np.full(2, np.nan)
+        if not np.all(np.isfinite(nu)):
+            self.fallbacks += 1
+            return obs, self.classical(neighbours), "cacc-fallback"
+        return obs, nu, "policy"
+
+    def linearize(self, obs: np.ndarray | None, nu: np.ndarray, controller: str) -> Decision:
+        u = control.to_command(nu, self.estimator.mean, self.params, self.track)
+        return Decision(obs, nu, u, control.wheel_angle(u[1], self.params), controller)
+
+    # ------------------------------------------------------------------ guard
+    def guard_inputs(self, sample: Sample) -> GuardInputs:
+        own = self.estimator.mean
+        front_expected = None
+        if "front" in sample.ranges_fresh:
+            front_expected = float(self.estimator.expected_ranges(own[None], ["front"])[0, 0])
+        return GuardInputs(
+            speed_mps=float(own[3]), estimator_valid=self.valid(), imu_age_s=sample.imu_age_s,
+            ranges_age_s=sample.ranges_age_s,
+            ahead_gap_m=self.ahead.gap_m if self.ahead else None,
+            ahead_closing_mps=self.ahead.closing_speed_mps if self.ahead else 0.0,
+            front_range_m=sample.ranges_fresh.get("front"), front_expected_m=front_expected,
+        )
+
+    def guard(self, decision: Decision, sample: Sample, dt: float) -> GuardedCommand:
+        cmd = self.guard_state.apply(float(decision.command[0]), decision.steering_rad, self.guard_inputs(sample), dt)
+        self.applied = np.array([cmd.speed_mps, float(curvature_from_steering(np.float64(cmd.steering_rad),
+                                                                              self.params.wheelbase_m))])
+        self.prev_virtual = np.asarray(decision.virtual, float) if cmd.state == "ok" else np.zeros(2)
+        return cmd
+

@@ -1,0 +1,274 @@
+"""The car's control loop: sample -> estimate -> exchange -> decide -> guard -> actuate -> record.
+
+`Runtime` owns the I/O (serial devices, the Zenoh link, the log); `CarBrain` the decisions. The car
+gets nothing but bytes from its serial ports and belief messages from its peers. A device that dies
+is reopened by its driver while the guard brings the car to a controlled stop; the loop keeps running.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from marlcc.shared import belief as belief_codec
+from marlcc.shared import sensors
+from marlcc.vehicle.brain import CarBrain, Decision, Sample
+from marlcc.vehicle.config import CarConfig
+from marlcc.vehicle.drivers import imu, maestro, ultrasonic
+from marlcc.vehicle.health import InputHealth
+from marlcc.vehicle.peers import LinkEmulator, PeerLink, PeerTable
+from marlcc.vehicle.policy import OnnxPolicy
+from marlcc.vehicle.ratekeeper import RateKeeper, Tick
+from marlcc.vehicle.recorder import Recorder, jsonable
+from marlcc.vehicle.safety import GuardedCommand, neutral_command
+
+log = logging.getLogger("marlcc.vehicle")
+STAGES = ("drivers", "ukf", "publish", "fusion", "policy", "linearization", "guard", "actuate", "record")
+
+
+def calibration(c: Any) -> maestro.Calibration:
+    return maestro.Calibration(c.channel, c.neutral_us, c.us_per_unit, c.min_us, c.max_us)
+
+
+@dataclass
+class Stopwatch:
+    """Per-stage compute time of the current tick (perf_counter: profiling only, not control)."""
+
+    laps: dict[str, float] = field(default_factory=dict)
+    _t: float = 0.0
+
+    def start(self) -> None:
+        self.laps = {}
+        self._t = time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        t = time.perf_counter()
+        self.laps[stage] = self.laps.get(stage, 0.0) + (t - self._t)
+        self._t = t
+
+
+class Devices:
+    """The car's serial devices: IMU and range finders read in their threads, the Maestro written."""
+
+    def __init__(self, cfg: CarConfig) -> None:
+        d = cfg.devices
+        self.imu = imu.ImuPort(d.imu, d.imu_baud, d.reconnect_s)
+        self.ranges = {m: ultrasonic.UltrasonicPort(p, d.ultrasonic_baud, d.reconnect_s)
+                       for m, p in d.ultrasonic.items()}
+        self.motor = maestro.MaestroPort(d.motor, calibration(cfg.calibration.steering),
+                                         calibration(cfg.calibration.throttle), d.motor_baud, d.reconnect_s)
+        self.latest_range: dict[str, tuple[float, float]] = {}
+        """Mount -> (arrival time, range m) of its latest valid reading."""
+
+    def start(self) -> None:
+        self.imu.start()
+        for port in self.ranges.values():
+            port.start()
+
+    def stop(self) -> None:
+        self.imu.stop()
+        for port in self.ranges.values():
+            port.stop()
+        self.motor.close()
+
+    def health(self) -> dict[str, Any]:
+        out = {"imu": self.imu.health().__dict__, "motor": {"port": self.motor.port, "connected": self.motor.connected,
+                                                            "writes": self.motor.writes,
+                                                            "write_errors": self.motor.write_errors}}
+        out.update({f"ultrasonic.{m}": p.health().__dict__ for m, p in self.ranges.items()})
+        return out
+
+    def sample(self, now_s: float, health: InputHealth, ranges_stale_s: float) -> Sample:
+        out = Sample()
+        packets = self.imu.drain()
+        accel = [p.values for t, p in packets if p.kind == imu.TYPE_ACCEL]
+        gyro = [p.values[2] for t, p in packets if p.kind == imu.TYPE_GYRO]
+        if accel and gyro:
+            out.imu_accel_xy = np.mean(np.asarray(accel)[:, :2], axis=0).tolist()
+            out.imu_gyro_z = float(np.mean(gyro))
+            health.update("imu", max(t for t, _ in packets))
+        for mount, port in self.ranges.items():
+            readings = [(t, mm) for t, mm in port.drain() if mm > 0]  # 0: no echo (A02YYUW)
+            if readings:
+                t, mm = readings[-1]
+                rng = min(max(mm / 1000.0, sensors.ULTRASONIC_MIN_M), sensors.ULTRASONIC_MAX_M)
+                self.latest_range[mount] = (t, rng)
+                out.ranges_new[mount] = rng
+                health.update("ranges", t)
+        out.ranges_fresh = {m: r for m, (t, r) in self.latest_range.items() if now_s - t <= ranges_stale_s}
+        out.imu_age_s = health.age("imu", now_s)
+        out.ranges_age_s = health.age("ranges", now_s)
+        return out
+
+
+class Runtime:
+    def __init__(self, cfg: CarConfig, log_path: str | Path | None = None) -> None:
+        self.cfg = cfg
+        self.policy = OnnxPolicy(cfg.policy.path) if cfg.policy.controller == "policy" else None
+        self.brain = CarBrain(cfg, self.policy)
+        self.devices = Devices(cfg)
+        p = cfg.peers
+        self.table = PeerTable(cfg.car.fleet, cfg.car.id, cfg.car.path_id, p.stale_after_s, p.alive_after_s)
+        self.emulator = LinkEmulator(p.inject_delay_s, p.inject_delay_jitter_s, p.inject_loss, p.inject_seed)
+        self.link: PeerLink | None = None
+        self.health = InputHealth({"imu": cfg.safety.imu_stale_s, "ranges": cfg.safety.ranges_stale_s})
+        self.rate = RateKeeper(cfg.loop.rate_hz)
+        self.recorder: Recorder | None = None
+        self._log_path = log_path
+        self.stop_event = threading.Event()
+        self.seq = 0
+        self.last_command: GuardedCommand = neutral_command()
+        self.first_command_s: float | None = None
+        self.watch = Stopwatch()
+        self.stage_history: list[dict[str, float]] = []
+        self.keep_stage_history = False
+        self._next_status_s = -math.inf
+        self._last_state = "ok"
+
+    # ------------------------------------------------------------------ lifecycle
+    def open(self) -> Runtime:
+        cfg = self.cfg
+        self.devices.start()
+        self.link = PeerLink(cfg.car.fleet, cfg.car.id, cfg.zenoh.listen, cfg.zenoh.connect, cfg.zenoh.multicast,
+                             cfg.peers.buffer_size)
+        if cfg.record.enabled:
+            path = self._log_path or Path(cfg.record.directory) / (
+                f"car{cfg.car.id}-{datetime.now(UTC).strftime('%Y%m%dT%H%M%S')}.mcap")
+            self.recorder = Recorder(path, cfg.record.flush_period_s)
+            meta = self.policy.metadata if self.policy else None
+            self.recorder.write("/config", time.time(), {"config": cfg.to_dict(), "policy_metadata": meta})
+        return self
+
+    def close(self) -> None:
+        """Neutral to the motor, close the log and the link, stop the readers (safe to call twice)."""
+        now = self.rate.now()
+        self.devices.motor.neutral(now)
+        self.last_command = neutral_command()
+        if self.recorder is not None:
+            self.recorder.write("/event", time.time(), {"event": "stop", "ticks": self.rate.index})
+            self.recorder.close()
+            self.recorder = None
+        if self.link is not None:
+            self.link.close()
+            self.link = None
+        self.devices.stop()
+
+    def run(self, max_ticks: int | None = None) -> None:
+        while not self.stop_event.is_set() and (max_ticks is None or self.rate.index < max_ticks):
+            self.tick(self.rate.wait())
+
+    # ------------------------------------------------------------------ the tick
+    def tick(self, t: Tick) -> GuardedCommand:
+        w = self.watch
+        w.start()
+        sample = self.devices.sample(t.now_s, self.health, self.cfg.safety.ranges_stale_s)
+        w.lap("drivers")
+        self.brain.estimate(t.dt_s, sample)
+        w.lap("ukf")
+        peers = self.exchange(t)
+        w.lap("fusion")
+        decision = self.decide(peers, sample, t.wall_s)
+        command = self.brain.guard(decision, sample, t.dt_s)
+        w.lap("guard")
+        self.actuate(command, t.now_s)
+        w.lap("actuate")
+        self.record(t, sample, peers, decision, command)
+        w.lap("record")
+        if self.keep_stage_history:
+            self.stage_history.append(dict(w.laps))
+        return command
+
+    def exchange(self, t: Tick) -> list[belief_codec.Belief]:
+        """Publish own belief; validate what arrived; return the fresh peer beliefs (fused in decide)."""
+        self.seq += 1
+        self.link.publish_belief(belief_codec.encode(self.brain.own_message(self.seq, t.wall_s)))
+        self.watch.lap("publish")
+        received = self.link.take()
+        released, lost = self.emulator.pass_through([(t.now_s, item) for item in received], t.now_s)
+        if lost:
+            self.table.drop("injected_loss", lost)
+        overflow = self.link.overflow - self.table.drops["overflow"]
+        if overflow > 0:
+            self.table.drop("overflow", overflow)
+        for key, payload in released:
+            self.table.ingest(key, payload, t.wall_s)
+        self._status(t)
+        return self.table.fresh(t.wall_s)
+
+    def decide(self, peers: list[belief_codec.Belief], sample: Sample, wall_s: float) -> Decision:
+        neighbours = self.brain.fuse(peers, wall_s, sample)
+        self.watch.lap("fusion")
+        obs, nu, controller = self.brain.decide_virtual(neighbours, sample)
+        self.watch.lap("policy")
+        decision = self.brain.linearize(obs, nu, controller)
+        self.watch.lap("linearization")
+        return decision
+
+    def actuate(self, command: GuardedCommand, now_s: float) -> None:
+        self.devices.motor.command(command.steering_rad, command.speed_mps, now_s)
+        if self.first_command_s is None:
+            self.first_command_s = now_s
+        if command.state != self._last_state:  # logged once per burst, not every tick
+            log.warning("guard: %s -> %s", self._last_state, command.state)
+            self._last_state = command.state
+        self.last_command = command
+
+    def record(self, t: Tick, sample: Sample, peers: list[belief_codec.Belief], decision: Decision,
+               command: GuardedCommand) -> None:
+        if self.recorder is None:
+            return
+        est = self.brain.estimator
+        self.recorder.write("/tick", t.wall_s, {
+            "tick": t.index, "now_s": t.now_s, "wall_s": t.wall_s, "dt_s": t.dt_s, "lag_s": t.lag_s,
+            "sample": sample.to_dict(),
+            "peers": [belief_to_dict(m) for m in peers],
+            "belief": {"mean": est.mean, "cov": est.cov, "valid": self.brain.valid()},
+            "observation": decision.observation, "virtual": decision.virtual, "fl_command": decision.command,
+            "controller": decision.controller,
+            "command": {"speed_mps": command.speed_mps, "steering_rad": command.steering_rad, "state": command.state},
+        })
+        self.recorder.maybe_flush(t.now_s)
+
+    # ------------------------------------------------------------------ status
+    def status(self, t: Tick) -> dict[str, Any]:
+        est = self.brain.estimator
+        return {
+            "car_id": self.cfg.car.id, "wall_s": t.wall_s, "tick": t.index,
+            "controller": self.cfg.policy.controller,
+            "loop": {"rate_hz": self.cfg.loop.rate_hz, "lag_s": self.rate.lag_s, "max_lag_s": self.rate.max_lag_s,
+                     "missed_deadlines": self.rate.missed_deadlines},
+            "guard": {"state": self.last_command.state, "counts": self.brain.guard_state.counts,
+                      "speed_mps": self.last_command.speed_mps, "steering_rad": self.last_command.steering_rad},
+            "belief": {"mean": est.mean.round(4).tolist(), "std": est.std().round(4).tolist(),
+                       "valid": self.brain.valid()},
+            "peers": {"heard": [h.__dict__ for h in self.table.health(t.wall_s)], "drops": self.table.drops,
+                      "accepted": self.table.accepted},
+            "inputs": self.health.view(t.now_s),
+            "estimator": est.counters.__dict__,
+            "devices": self.devices.health(),
+        }
+
+    def _status(self, t: Tick) -> None:
+        if t.now_s < self._next_status_s:
+            return
+        self._next_status_s = t.now_s + self.cfg.loop.status_period_s
+        self.link.publish_status(jsonable(self.status(t)))
+
+
+def belief_to_dict(m: belief_codec.Belief) -> dict[str, Any]:
+    return {"car_id": m.car_id, "seq": m.seq, "stamp_s": m.stamp_s, "mean": np.asarray(m.mean).tolist(),
+            "cov": np.asarray(m.cov).tolist(), "path_id": m.path_id, "valid": m.valid,
+            "target_speed_mps": m.target_speed_mps, "accel_along_mps2": m.accel_along_mps2,
+            "accel_lateral_mps2": m.accel_lateral_mps2}
+
+
+def belief_from_dict(d: dict[str, Any]) -> belief_codec.Belief:
+    return belief_codec.Belief(**{**d, "mean": np.asarray(d["mean"]), "cov": np.asarray(d["cov"])})

@@ -82,7 +82,8 @@ def simulate_run(seed: int, steps: int, track: Track, noise: estimation.NoiseMod
         est.update_imu(imu[:2], imu[2], u)
         if k % 2 == 0:
             r = estimation.hx_ranges(z[None], track.arrays, walls, sensors.MOUNTS, 3)[0]
-            r = np.clip(r + rng.normal(0, noise.range_std_m, r.shape), sensors.ULTRASONIC_MIN_M, sensors.ULTRASONIC_MAX_M)
+            r = np.clip(r + rng.normal(0, noise.range_std_m, r.shape), sensors.ULTRASONIC_MIN_M,
+                        sensors.ULTRASONIC_MAX_M)
             est.update_ranges(dict(zip(sensors.MOUNT_NAMES, r, strict=True)))
         e = est.residual_x(z, est.mean)
         nees.append(float(e @ np.linalg.solve(est.cov, e)))

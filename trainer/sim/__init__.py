@@ -1,0 +1,1 @@
+"""The vectorized fleet simulator: functional core, sensing, comms, beliefs, rewards, controllers, env."""

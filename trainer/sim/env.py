@@ -1,0 +1,502 @@
+"""`FleetEnv`: the vectorized fleet simulator behind the `trainer.env_api.VecEnv` protocol.
+
+One step (20 Hz on the testbed), for every env and agent at once:
+1. actions -> virtual controls (learners; plus the lane-keeping assist), IDM for humans, the speed
+   profile for scripted cars -> actuator commands through the shared feedback linearization, computed
+   on each car's own belief (humans and scripted cars on the truth);
+2. the true state advances with the shared model (`core.advance`); rewards from the states before
+   and after (`rewards.step_rewards`); the team reward is their mean;
+3. sensing (IMU every step, ultrasonic at 10 Hz), message reception, the batched UKF
+   (predict, IMU, ranges, gap to the car ahead), the own belief broadcast;
+4. observations (`observe.build`) and the critic's global state; envs that ended are reset.
+
+`coalition_values` steps the same state under per-coalition joint actions without changing it:
+each agent's next state is computed once under its own action and once under the default action,
+and each coalition selects per agent, so the cost is two dynamics steps plus C reward evaluations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from marlcc.shared import features
+from marlcc.shared.estimation import NOISE
+from marlcc.shared.model import Randomization, randomize
+from marlcc.shared.observation import LAYOUT
+from marlcc.shared.sensors import ULTRASONIC_MAX_M
+from marlcc.trainer.env_api import Observation, StepResult
+from marlcc.trainer.scenarios import registry
+from marlcc.trainer.scenarios.base import Scenario
+from marlcc.trainer.sim import belief_filter as bf
+from marlcc.trainer.sim import comms, observe
+from marlcc.trainer.sim.controllers import ControllerConfig, fcfs_terms
+from marlcc.trainer.sim.core import (
+    BIG_M,
+    Context,
+    RouteMap,
+    advance,
+    build_context,
+    command,
+    conflict_table,
+    gather_agents,
+    leaders,
+    nearest,
+    torch_params,
+)
+from marlcc.trainer.sim.rewards import RewardConsts, RewardWeights, step_rewards
+from marlcc.trainer.sim.sensing import (
+    SensorConfig,
+    WallIndex,
+    imu_reading,
+    mounts_for,
+    noisy_ranges,
+    scenario_walls,
+    true_ranges,
+)
+
+STATE_FEATURES = 9
+"""Per-agent entries of the critic's global state (see `FleetEnv.global_state`)."""
+INITIAL_STD = (0.05, 0.02, 0.02, 0.05, 0.02)
+"""1-sigma of the initial belief around the start pose (the cars start from a known grid)."""
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    num_envs: int = 16
+    belief: bool = True
+    """False: the 'without belief' ablation: no filter; raw latest readings, dead reckoning, raw messages."""
+    dgc: bool = True
+    """False: the 'without geometric control' ablation: actions are raw (accel m/s^2, curvature 1/m)."""
+    lane_keeping_assist: bool = True
+    """Add `shared.features.lane_keeping_accel` to the lateral action (the car does the same)."""
+    randomize: bool = True
+    randomization: Randomization = field(default_factory=Randomization)
+    sensor_noise_rel: float = 0.3
+    """Domain randomization: each env's range noise scaled by U(1 - x, 1 + x)."""
+    delay_rel: float = 0.2
+    """Domain randomization: each env's mean comm delay scaled by U(1 - x, 1 + x)."""
+    sensors: SensorConfig = field(default_factory=SensorConfig)
+    comm: comms.CommConfig | None = None
+    """None: CommConfig with the scenario's radio range."""
+    rewards: RewardWeights | None = None
+    """None: RewardWeights with the scenario's spacing mode."""
+    terminate_on_collision: bool = True
+    k_near: int = 4
+    """Near cars checked for contact and cast against by the range finders."""
+    seed: int = 0
+    device: str = "cpu"
+
+    def validate(self, num_agents: int) -> None:
+        if self.num_envs < 1:
+            raise ValueError(f"SimConfig.num_envs must be >= 1, got {self.num_envs}")
+        if num_agents < 2:
+            raise ValueError(f"the fleet simulator needs at least 2 agents, got {num_agents}")
+        for name in ("sensor_noise_rel", "delay_rel"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"SimConfig.{name} must be in [0, 1), got {getattr(self, name)}")
+        self.sensors.validate()
+        if self.comm is not None:
+            self.comm.validate()
+
+
+@dataclass
+class SimState:
+    """Everything that changes, batched over envs (dataclass of tensors)."""
+
+    z: torch.Tensor
+    """[E, N, 5] true track-frame state."""
+    route: torch.Tensor
+    accel: torch.Tensor
+    """[E, N] along-track acceleration of the last step (for jerk)."""
+    nu: torch.Tensor
+    """[E, N, 2] last applied virtual control."""
+    u: torch.Tensor
+    """[E, N, 2] last actuator command."""
+    t: torch.Tensor
+    """[E] steps into the episode."""
+    human: torch.Tensor
+    scripted: torch.Tensor
+    mean: torch.Tensor
+    """[E, N, 5] belief mean (or the raw estimate without belief)."""
+    cov: torch.Tensor
+    """[E, N, 5, 5]"""
+    ranges: torch.Tensor
+    """[E, N, B] latest ultrasonic readings."""
+    wall_front: torch.Tensor
+    """[E, N] front range the belief expects from the walls."""
+    range_closing: torch.Tensor
+    imu_bias: torch.Tensor
+    noise_scale: torch.Tensor
+    """[E, 1] per-env range noise scale."""
+    delay_scale: torch.Tensor
+    """[E] per-env comm delay scale."""
+    ep_return: torch.Tensor
+    ep_collisions: torch.Tensor
+
+
+class FleetEnv:
+    """The VecEnv of `trainer.env_api` on one scenario (see the module docstring)."""
+
+    def __init__(self, scenario: Scenario | str = "testbed", config: SimConfig | None = None,
+                 **scenario_kwargs) -> None:
+        self.scenario = registry.make(scenario, **scenario_kwargs) if isinstance(scenario, str) else scenario
+        if not isinstance(scenario, str) and scenario_kwargs:
+            raise TypeError(f"scenario kwargs {sorted(scenario_kwargs)} given with a Scenario instance")
+        self.config = config or SimConfig()
+        sc, cfg = self.scenario, self.config
+        cfg.validate(sc.num_agents)
+        self.device = torch.device(cfg.device)
+        self.num_envs, self.num_agents = cfg.num_envs, sc.num_agents
+        self.obs_dim, self.action_dim = LAYOUT.size, 2
+        self.state_dim = STATE_FEATURES * self.num_agents + 1
+        self.comm = cfg.comm or comms.CommConfig(range_m=sc.comm_range_m)
+        self.comm.validate()
+        self.weights = cfg.rewards or RewardWeights(two_sided_spacing=sc.two_sided_spacing)
+        self.routes = RouteMap(sc, self.device)
+        self.table = conflict_table(sc, self.device)
+        self.nominal = sc.vehicle
+        self.mounts = mounts_for(sc.vehicle)
+        self.walls = scenario_walls(sc)
+        self.wall_index = WallIndex(sc, self.walls, self.mounts, self.device)
+        self.zone_m = sc.vehicle.length_m
+        self.consts = RewardConsts(
+            dt_s=sc.dt_s, target_speed_mps=sc.target_speed_mps, standstill_m=sc.standstill_m,
+            time_headway_s=sc.time_headway_s, length_m=sc.vehicle.length_m, width_m=sc.vehicle.width_m,
+            jerk_scale_mps3=sc.vehicle.max_accel_mps2 / 0.5, proximity_m=2.0 * sc.vehicle.length_m)
+        self.ctrl = ControllerConfig(standstill_m=sc.standstill_m, time_headway_s=sc.time_headway_s,
+                                     max_accel_mps2=sc.vehicle.max_accel_mps2)
+        if cfg.dgc:
+            scale = [sc.vehicle.max_accel_mps2, 0.5 * sc.vehicle.max_accel_mps2]
+        else:
+            scale = [sc.vehicle.max_accel_mps2, float(np.tan(sc.vehicle.max_steer_rad) / sc.vehicle.wheelbase_m)]
+        self.action_scale = torch.tensor(scale, device=self.device)
+        self.range_period = max(1, int(round(1.0 / (cfg.sensors.range_rate_hz * sc.dt_s))))
+        self.depth = self.comm.depth(sc.dt_s)
+        self.range_var = (NOISE.range_std_m ** 2)
+        self.tick = 0
+        self.reset(cfg.seed)
+
+    # ---------------------------------------------------------------- reset
+
+    def reset(self, seed: int | None = None) -> Observation:
+        if seed is not None:
+            self.np_rng = np.random.default_rng(seed)
+            self.gen = torch.Generator(device=self.device).manual_seed(seed)
+        self.tick = 0
+        self.comm_state = comms.empty(self.num_envs, self.num_agents, self.depth, self.device)
+        self.state, self.params = self._fresh(self.num_envs)
+        self.learning_mask = ~(self.state.human | self.state.scripted)
+        self._after_state_change()
+        return Observation(self._observe(), self.global_state())
+
+    def _fresh(self, count: int):
+        """A SimState and true parameters for `count` new episodes."""
+        sc, cfg, dev = self.scenario, self.config, self.device
+        shape = (count, self.num_agents)
+        spawn = sc.spawn(self.np_rng, count)
+        params = (randomize(sc.vehicle, self.np_rng, shape, cfg.randomization) if cfg.randomize
+                  else randomize(sc.vehicle, self.np_rng, shape, Randomization(0.0, 0.0, 0.0)))
+        params = torch_params(params, dev)
+        f32 = {"dtype": torch.float32, "device": dev}
+        z = torch.zeros(*shape, 5, **f32)
+        z[..., 0] = torch.as_tensor(spawn.s_m, **f32)
+        z[..., 3] = torch.as_tensor(spawn.speed_mps, **f32)
+        std = torch.tensor(INITIAL_STD, **f32)
+        mean = z + std * torch.randn(*shape, 5, generator=self.gen, **f32)
+        rel = lambda x, size: torch.empty(size, **f32).uniform_(1.0 - x, 1.0 + x, generator=self.gen)  # noqa: E731
+        state = SimState(
+            z=z, route=torch.as_tensor(spawn.route, dtype=torch.long, device=dev),
+            accel=torch.zeros(shape, **f32), nu=torch.zeros(*shape, 2, **f32),
+            u=torch.stack([z[..., 3], torch.zeros(shape, **f32)], dim=-1), t=torch.zeros(count, dtype=torch.long,
+                                                                                       device=dev),
+            human=torch.as_tensor(spawn.human, device=dev), scripted=torch.as_tensor(spawn.scripted, device=dev),
+            mean=mean, cov=torch.diag_embed((std ** 2).expand(*shape, 5)).clone(),
+            ranges=torch.full((*shape, len(self.mounts)), ULTRASONIC_MAX_M, **f32),
+            wall_front=torch.full(shape, ULTRASONIC_MAX_M, **f32), range_closing=torch.zeros(shape, **f32),
+            imu_bias=cfg.sensors.gyro_bias_radps * torch.randn(*shape, generator=self.gen, **f32),
+            noise_scale=rel(cfg.sensor_noise_rel, (count, 1)), delay_scale=rel(cfg.delay_rel, (count,)),
+            ep_return=torch.zeros(count, **f32), ep_collisions=torch.zeros(count, **f32),
+        )
+        return state, params
+
+    def _reset_envs(self, done: torch.Tensor) -> None:
+        idx = torch.nonzero(done).squeeze(-1)
+        if idx.numel() == 0:
+            return
+        new, params = self._fresh(int(idx.numel()))
+        for name in SimState.__dataclass_fields__:
+            getattr(self.state, name)[idx] = getattr(new, name)
+        for name in params.__dataclass_fields__:
+            value = getattr(self.params, name)
+            if isinstance(value, torch.Tensor):
+                value[idx] = getattr(params, name)
+        comms.forget(self.comm_state, done)
+        self.learning_mask = ~(self.state.human | self.state.scripted)
+
+    # ---------------------------------------------------------------- the API
+
+    def default_actions(self) -> torch.Tensor:
+        """Hold speed and lane: zero virtual acceleration (the assist keeps the lane when on)."""
+        act = torch.zeros(self.num_envs, self.num_agents, 2, device=self.device)
+        if not self.config.lane_keeping_assist:
+            act[..., 1] = self._assist_lateral(self.state.mean, raw=not self.config.dgc)
+            if not self.config.dgc:
+                act[..., 1] = act[..., 1] + self.routes.curvature(self.state.mean[..., 0], self.state.route)
+        return act
+
+    def step(self, actions: torch.Tensor) -> StepResult:
+        st, sc = self.state, self.scenario
+        self._check_actions(actions)
+        nu, u = self._commands(actions)
+        z_next = advance(st.z, st.route, u, self.params, self.routes, sc.dt_s, sc.substeps)
+        reward, ev = step_rewards(st.z, z_next, st.accel, st.route, self.ctx, self.routes, self.consts,
+                                  self.weights)
+        team = reward.mean(-1)
+        info = self._info(ev)
+        st.z, st.accel, st.nu, st.u = z_next, ev["accel"], nu, u
+        st.t += 1
+        st.ep_return += team
+        st.ep_collisions += info["collisions"]
+        self.tick += 1
+        self._respawn_exits()
+        self._sense_and_believe()
+        done = st.t >= sc.horizon_steps
+        if self.config.terminate_on_collision:
+            done = done | ev["collided"].any(-1)
+        info["final_return"] = torch.where(done, st.ep_return, torch.zeros_like(team))
+        info["final_length"] = torch.where(done, st.t.float(), torch.zeros_like(team))
+        info["final_collisions"] = torch.where(done, st.ep_collisions, torch.zeros_like(team))
+        self._reset_envs(done)
+        self._after_state_change()
+        return StepResult(self._observe(), self.global_state(), reward, team, done, info)
+
+    def coalition_values(self, actions: torch.Tensor, coalitions: torch.Tensor) -> torch.Tensor:
+        """[E, C] team reward of the step had only each coalition's members taken `actions` (no state change)."""
+        st, sc = self.state, self.scenario
+        self._check_actions(actions)
+        if coalitions.shape[0] != self.num_envs or coalitions.shape[-1] != self.num_agents or coalitions.dim() != 3:
+            raise ValueError(f"coalitions must be [E={self.num_envs}, C, N={self.num_agents}] bool, "
+                             f"got {tuple(coalitions.shape)}")
+        _, u_own = self._commands(actions)
+        _, u_def = self._commands(self.default_actions())
+        both = torch.cat([u_own, u_def], dim=0)
+        z2 = advance(st.z.repeat(2, 1, 1), st.route.repeat(2, 1), both, _repeat_params(self.params, 2),
+                     self.routes, sc.dt_s, sc.substeps)
+        z_own, z_def = z2[: self.num_envs], z2[self.num_envs:]
+        member = coalitions.bool().unsqueeze(-1)
+        z_c = torch.where(member, z_own.unsqueeze(1), z_def.unsqueeze(1))  # [E, C, N, 5]
+        reward, _ = step_rewards(st.z, z_c, st.accel, st.route, self.ctx, self.routes, self.consts, self.weights)
+        return reward.mean(-1)
+
+    # ---------------------------------------------------------------- internals
+
+    def _check_actions(self, actions: torch.Tensor) -> None:
+        want = (self.num_envs, self.num_agents, self.action_dim)
+        if tuple(actions.shape) != want:
+            raise ValueError(f"actions must be {want}, got {tuple(actions.shape)}")
+
+    def _assist_lateral(self, z: torch.Tensor, raw: bool) -> torch.Tensor:
+        """Lane-keeping lateral virtual control (raw=True: as a curvature correction for the no-DGC ablation)."""
+        d_dot = features.lateral_rate(z[..., 2], z[..., 3], z[..., 4], self.nominal.ref_offset_m)
+        lateral = features.lane_keeping_accel(z[..., 1], d_dot)
+        if not raw:
+            return lateral
+        return lateral / torch.clamp(z[..., 3], min=0.2) ** 2
+
+    def _controlled_nu(self) -> torch.Tensor:
+        """Virtual controls of humans (IDM + FCFS on the truth) and scripted cars (speed profile)."""
+        st, sc, ctx = self.state, self.scenario, self.ctx
+        v = st.z[..., 3]
+        lane_s = self.routes.lane_s(st.z[..., 0], st.route)
+        gap = self.routes.wrap_delta(gather_agents(lane_s, ctx.leader) - lane_s) - sc.vehicle.length_m
+        closing = v - gather_agents(v, ctx.leader)
+        gap, closing, present = fcfs_terms(v, gap, closing, ctx.leader_present, ctx.conflict_dist,
+                                           ctx.partner_dist, gather_agents(v, ctx.partner), ctx.partner_present,
+                                           self.ctrl)
+        idm = sc.idm
+        along = features.idm_accel(gap, v, closing, present.float(), idm.desired_speed_mps, idm.time_headway_s,
+                                   idm.standstill_m, idm.max_accel_mps2, idm.comfort_decel_mps2, idm.exponent)
+        if bool(st.scripted.any()):
+            t_s = (st.t.float() * sc.dt_s).cpu().numpy()
+            profile = torch.as_tensor(sc.scripted_speed(t_s), dtype=torch.float32, device=self.device)
+            along = torch.where(st.scripted, features.cruise_accel(v, profile.unsqueeze(-1), 2.0), along)
+        along = along.clamp(-sc.vehicle.max_accel_mps2, sc.vehicle.max_accel_mps2)
+        return torch.stack([along, self._assist_lateral(st.z, raw=False)], dim=-1)
+
+    def _commands(self, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(applied virtual control, actuator command) [E, N, 2] for the learners' physical actions."""
+        st, cfg = self.state, self.config
+        learner = self.learning_mask.unsqueeze(-1)
+        ctrl_nu = self._controlled_nu()
+        u_ctrl = command(ctrl_nu, st.z, st.route, self.nominal, self.routes, dgc=True)
+        act = actions
+        if cfg.lane_keeping_assist:
+            assist = self._assist_lateral(st.mean, raw=not cfg.dgc)
+            if not cfg.dgc:
+                assist = assist + self.routes.curvature(st.mean[..., 0], st.route)
+            act = torch.stack([actions[..., 0], actions[..., 1] + assist], dim=-1)
+        u_learn = command(act, st.mean, st.route, self.nominal, self.routes, dgc=cfg.dgc)
+        return torch.where(learner, act, ctrl_nu), torch.where(learner, u_learn, u_ctrl)
+
+    def _after_state_change(self) -> None:
+        st = self.state
+        self.ctx: Context = build_context(st.z, st.route, self.routes, self.table, self.config.k_near, self.zone_m)
+
+    def _respawn_exits(self) -> None:
+        """Open routes: a car near its route's end re-enters at the start (continuous arrivals)."""
+        if self.scenario.closed:
+            return
+        st = self.state
+        out = st.z[..., 0] > self.routes.length[st.route] - self.scenario.exit_margin_m
+        if not bool(out.any()):
+            return
+        start = torch.as_tensor(self.scenario.respawn_s(st.route.cpu().numpy()), dtype=torch.float32,
+                                device=self.device)
+        # Enter behind the last car already queued on the route, if that one is close to the start.
+        s_masked = torch.where(out, torch.full_like(st.z[..., 0], BIG_M), st.z[..., 0])
+        same = st.route.unsqueeze(-1) == st.route.unsqueeze(-2)
+        last = torch.where(same, s_masked.unsqueeze(-2), torch.full_like(same, BIG_M, dtype=torch.float32)).amin(-1)
+        spacing = self.scenario.standstill_m + self.scenario.vehicle.length_m + self.scenario.time_headway_s * \
+            self.scenario.target_speed_mps
+        entry = torch.minimum(start, last - spacing).clamp(min=0.0)
+        dz = torch.stack([entry - st.z[..., 0], -st.z[..., 1], -st.z[..., 2], torch.zeros_like(entry),
+                          -st.z[..., 4]], dim=-1)
+        st.z = torch.where(out.unsqueeze(-1), st.z + dz, st.z)
+        st.mean = torch.where(out.unsqueeze(-1), st.mean + dz, st.mean)
+        st.accel = torch.where(out, torch.zeros_like(st.accel), st.accel)
+
+    def _sense_and_believe(self) -> None:
+        st, sc, cfg = self.state, self.scenario, self.config
+        e, n = self.num_envs, self.num_agents
+        f32 = {"dtype": torch.float32, "device": self.device}
+        now = st.t.float() * sc.dt_s
+        imu = imu_reading(st.z, st.u, self.params, st.imu_bias, torch.randn(e, n, 3, generator=self.gen, **f32),
+                          cfg.sensors)
+        range_due = self.tick % self.range_period == 0
+        if range_due:
+            x, y, heading = self.routes.pose(st.z, st.route)
+            near, _ = nearest(x, y, min(cfg.sensors.near_cars, n - 1))
+            clean = true_ranges(x, y, heading, self.wall_index.candidates(st.z[..., 0], st.route), near,
+                                self.params.length_m, self.params.width_m, self.mounts, cfg.sensors.rays_per_beam)
+            dropped = torch.rand(clean.shape, generator=self.gen, **f32) < cfg.sensors.range_dropout
+            noise = torch.randn(clean.shape, generator=self.gen, **f32) * st.noise_scale.unsqueeze(-1)
+            reading = noisy_ranges(clean, noise, dropped, cfg.sensors.range_noise_m)
+            front_old = st.ranges[..., observe.FRONT]
+            front_new = reading[..., observe.FRONT]
+            both = (front_old < ULTRASONIC_MAX_M) & (front_new < ULTRASONIC_MAX_M)
+            period = self.range_period * sc.dt_s
+            st.range_closing = torch.where(both, (front_old - front_new) / period, torch.zeros_like(front_new))
+            st.ranges = reading
+        comms.receive(self.comm_state, now, self._slot_order())
+        view = observe.neighbour_view(self.comm_state.held_msg, self.comm_state.held_stamp, now, cfg.belief)
+        if cfg.belief:
+            self._filter(imu, range_due, view)
+        else:
+            self._dead_reckon(imu)
+        self._broadcast(now)
+
+    def _filter(self, imu: torch.Tensor, range_due: bool, view: observe.View) -> None:
+        st, sc = self.state, self.scenario
+        lap = self.routes.lap_m
+        b, _ = bf.predict(bf.Belief(st.mean, st.cov), st.u, sc.dt_s, self.nominal, self.routes, st.route)
+        all_valid = torch.ones_like(imu, dtype=torch.bool)
+        b, _ = bf.update(b, imu, bf.imu_model(st.u, self.nominal), bf.imu_variance(NOISE, imu.device), all_valid,
+                         lap, gate=False)
+        if range_due:
+            walls = self.wall_index.candidates(b.mean[..., 0], st.route)
+            hx = bf.range_model(self.routes, st.route, walls, self.mounts)
+            valid = st.ranges < ULTRASONIC_MAX_M
+            rvar = torch.full_like(st.ranges, self.range_var)
+            b, used = bf.update(b, st.ranges, hx, rvar, valid, lap, gate=True)
+            st.wall_front = hx(b.mean.unsqueeze(-2)).squeeze(-2)[..., observe.FRONT]
+            lane_s = self.routes.lane_s(b.mean[..., 0], st.route)
+            lead, present, centre = leaders(lane_s, self.routes.lane[st.route],
+                                            self.routes.lane_s(view.mean[..., 0], view.route),
+                                            self.routes.lane[view.route], view.valid, self.routes)
+            ahead_s = b.mean[..., 0] + centre
+            lead_var = view.var[..., 0].gather(-1, lead.unsqueeze(-1))
+            front_ok = valid[..., observe.FRONT:observe.FRONT + 1] & ~used[..., observe.FRONT:observe.FRONT + 1]
+            gap_valid = front_ok & present.unsqueeze(-1)
+            b, _ = bf.update(b, st.ranges[..., observe.FRONT:observe.FRONT + 1],
+                             bf.gap_model(ahead_s, sc.vehicle.length_m, lap),
+                             NOISE.gap_std_m ** 2 + lead_var, gap_valid, lap, gate=True)
+        st.mean, st.cov = b.mean, b.cov
+
+    def _dead_reckon(self, imu: torch.Tensor) -> None:
+        """Without belief: speed integrated from the accelerometer, yaw rate from the gyro, offset from side ranges."""
+        st, sc = self.state, self.scenario
+        ell = self.nominal.ref_offset_m
+        gyro = imu[..., 2]
+        v = st.mean[..., 3] + (imu[..., 0] + ell * gyro * gyro) * sc.dt_s
+        s = st.mean[..., 0] + v * sc.dt_s
+        if self.routes.lap_m is not None:
+            s = torch.remainder(s, self.routes.lap_m)
+        left, right = st.ranges[..., observe.LEFT], st.ranges[..., observe.RIGHT]
+        sides_ok = (left < ULTRASONIC_MAX_M) & (right < ULTRASONIC_MAX_M)
+        d = torch.where(sides_ok, 0.5 * (right - left), st.mean[..., 1])
+        st.mean = torch.stack([s, d, torch.zeros_like(s), v, gyro], dim=-1)
+        st.cov = torch.zeros_like(st.cov)
+
+    def _slot_order(self) -> list[int]:
+        head = self.tick % self.depth
+        return [(head + 1 + k) % self.depth for k in range(self.depth)]
+
+    def _broadcast(self, now: torch.Tensor) -> None:
+        st = self.state
+        e, n, k = self.num_envs, self.num_agents, self.comm.k_hop
+        f32 = {"dtype": torch.float32, "device": self.device}
+        x, y, _ = self.routes.pose(st.z, st.route)
+        count = comms.hops(x, y, ~st.human, self.comm)
+        normal = comms.truncnorm_resample(torch.randn(e, n, n, k, generator=self.gen, **f32), self.comm)
+        uniform = torch.rand(e, n, n, k, generator=self.gen, **f32)
+        delay = comms.link_delays(count, normal, uniform, self.comm, st.delay_scale)
+        var = torch.diagonal(st.cov, dim1=-2, dim2=-1)
+        msg = torch.cat([st.mean, var, st.route.unsqueeze(-1).float(), st.nu[..., :1]], dim=-1)
+        comms.send(self.comm_state, self.tick % self.depth, now, msg, delay)
+
+    def _observe(self) -> torch.Tensor:
+        st, sc = self.state, self.scenario
+        now = st.t.float() * sc.dt_s
+        view = observe.neighbour_view(self.comm_state.held_msg, self.comm_state.held_stamp, now, self.config.belief)
+        std = torch.sqrt(torch.diagonal(st.cov, dim1=-2, dim2=-1).clamp(min=0.0))
+        return observe.build(st.mean, std, st.route, st.ranges, st.wall_front, st.range_closing, view, st.nu,
+                             sc.target_speed_mps, sc.vehicle.length_m, self.nominal.ref_offset_m, self.routes,
+                             self.table, self.zone_m, NOISE.range_std_m)
+
+    def global_state(self) -> torch.Tensor:
+        """[E, 9 N + 1] truth for the centralized critic: per agent x, y (/ lap or route scale), cos, sin of the
+        heading, v / v_target, yaw rate, d / half lane width, human, scripted; then the episode fraction."""
+        st, sc = self.state, self.scenario
+        x, y, heading = self.routes.pose(st.z, st.route)
+        scale = max(float(self.routes.length.max()) / (2.0 * np.pi), 1.0)
+        per = torch.stack([x / scale, y / scale, torch.cos(heading), torch.sin(heading),
+                           st.z[..., 3] / sc.target_speed_mps, st.z[..., 4], st.z[..., 1] / self.routes.half_width[
+                               st.route], st.human.float(), st.scripted.float()], dim=-1)
+        frac = (st.t.float() / sc.horizon_steps).unsqueeze(-1)
+        return torch.cat([per.reshape(self.num_envs, -1), frac], dim=-1)
+
+    def _info(self, ev: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        ctx = self.ctx
+        both_in = (ctx.conflict_dist.abs() < self.zone_m) & ctx.partner_present & (ctx.partner_dist.abs() < self.zone_m)
+        present = ctx.leader_present
+        spacing = torch.where(present, ev["spacing_error"].abs(), torch.zeros_like(ev["gap"]))
+        return {
+            "collisions": ev["collided"].float().sum(-1),
+            "car_contacts": ev["car_contact"].float().sum(-1),
+            "wall_contacts": ev["wall_contact"].float().sum(-1),
+            "conflict_violations": both_in.float().sum(-1) / 2.0,
+            "j_safe": ev["j_safe"].mean(-1),
+            "mean_speed": self.state.z[..., 3].mean(-1),
+            "spacing_error": spacing.sum(-1) / present.float().sum(-1).clamp(min=1.0),
+        }
+
+
+def _repeat_params(params, times: int):
+    out = {}
+    for name in params.__dataclass_fields__:
+        value = getattr(params, name)
+        out[name] = value.repeat(times, 1) if isinstance(value, torch.Tensor) else value
+    return type(params)(**out)

@@ -1,0 +1,163 @@
+"""Car-like sensing: ultrasonic ranges ray-cast against walls and other cars, and the IMU.
+
+Ranges use `shared.sensors` (beam_origins, cast_ranges with the beam's cone, box_edges for the
+other cars' footprints), then noise, dropouts and the 0.03-4.5 m limits. Walls are culled per route
+and along-track bin to the segments any beam can see from inside the lane (`WallIndex`, built by
+exhaustive ray casts at construction), and only the K nearest cars are cast against: the result is
+the full cast's wherever a beam's nearest hit is in the candidate set (tested against the full cast).
+The IMU reads `shared.estimation.hx_imu` of the true state and command, plus noise and a per-car
+gyro bias.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from marlcc.shared import sensors
+from marlcc.shared.estimation import hx_imu, wall_segments
+from marlcc.shared.model import VehicleParams
+from marlcc.shared.track import Track
+from marlcc.trainer.scenarios.base import Scenario
+from marlcc.trainer.sim.core import gather_agents
+
+FAR_SEGMENT = (1.0e4, 1.0e4, 1.0e4 + 1.0, 1.0e4)
+"""Padding for candidate lists: a segment no beam can reach."""
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    range_noise_m: float = sensors.ULTRASONIC_NOISE_M
+    """1-sigma ultrasonic noise."""
+    range_dropout: float = 0.05
+    """Probability that a reading is missing (reads max range, the filter skips it)."""
+    range_rate_hz: float = sensors.ULTRASONIC_RATE_HZ
+    imu_rate_hz: float = sensors.IMU_RATE_HZ
+    accel_noise_mps2: float = sensors.IMU_ACCEL_NOISE_MPS2
+    gyro_noise_radps: float = sensors.IMU_GYRO_NOISE_RADPS
+    gyro_bias_radps: float = sensors.IMU_GYRO_BIAS_RADPS
+    """1-sigma of the per-car turn-on gyro bias."""
+    rays_per_beam: int = 3
+    near_cars: int = 4
+    """Other cars cast against (the nearest ones)."""
+
+    def validate(self) -> None:
+        if not 0.0 <= self.range_dropout < 1.0:
+            raise ValueError(f"SensorConfig.range_dropout must be in [0, 1), got {self.range_dropout}")
+        if self.rays_per_beam < 1 or self.near_cars < 0:
+            raise ValueError(f"SensorConfig: rays_per_beam >= 1 and near_cars >= 0, got {self}")
+
+
+def mounts_for(params: VehicleParams) -> tuple[sensors.Mount, ...]:
+    """The five range finders placed on a car of the given body size (toy car: `shared.sensors.MOUNTS`)."""
+    return sensors.toy_mounts(float(params.length_m), float(params.width_m))
+
+
+def scenario_walls(scenario: Scenario) -> np.ndarray:
+    """[M, 4] walls of all routes, without pieces that lie inside another route's lane (crossings, merges)."""
+    pieces = []
+    for i, track in enumerate(scenario.routes):
+        walls = track.walls
+        mid = 0.5 * (walls[:, :2] + walls[:, 2:])
+        keep = np.ones(len(walls), dtype=bool)
+        for j, other in enumerate(scenario.routes):
+            if j != i:
+                _, centre = other.centreline(0.25 * other.half_width_m)
+                dist = np.min(np.linalg.norm(mid[:, None, :] - centre[None, :, :], axis=-1), axis=1)
+                keep &= dist > 0.9 * other.half_width_m
+        pieces.append(walls[keep])
+    return np.vstack(pieces)
+
+
+def _hit_indices(walls: np.ndarray, ox: np.ndarray, oy: np.ndarray, ang: np.ndarray) -> np.ndarray:
+    """Index of the nearest wall each ray [R] hits within sensor range (-1 for a miss)."""
+    x1, y1, x2, y2 = (walls[None, :, k] for k in range(4))
+    dist = sensors.ray_segment_distance(ox[:, None], oy[:, None], np.cos(ang)[:, None], np.sin(ang)[:, None],
+                                        x1, y1, x2, y2, np.inf)
+    best = np.argmin(dist, axis=1)
+    return np.where(dist[np.arange(len(ox)), best] <= sensors.ULTRASONIC_MAX_M, best, -1)
+
+
+class WallIndex:
+    """Candidate walls per (route, along-track bin): every segment a beam hits from poses in the lane."""
+
+    def __init__(self, scenario: Scenario, walls: np.ndarray, mounts: tuple[sensors.Mount, ...],
+                 device: torch.device, bin_m: float | None = None) -> None:
+        self.bin_m = bin_m or 0.5 * min(r.lane_width_m for r in scenario.routes)
+        fan = np.linspace(-1.5, 1.5, 7) * sensors.ULTRASONIC_BEAM_HALF_ANGLE_RAD
+        tables = [self._route_table(track, walls, mounts, fan) for track in scenario.routes]
+        self.bins = torch.tensor([len(t) for t in tables], device=device)
+        width = max(len(c) for t in tables for c in t)
+        padded = np.vstack([walls, np.array(FAR_SEGMENT)[None, :]])
+        far = len(walls)
+        index = np.full((len(tables), int(self.bins.max()), width), far, dtype=np.int64)
+        for r, table in enumerate(tables):
+            for b, cand in enumerate(table):
+                index[r, b, :len(cand)] = cand
+        self.index = torch.as_tensor(index, device=device)  # [R, bins, K]
+        self.segments = torch.as_tensor(padded, dtype=torch.float32, device=device)  # [M + 1, 4]
+        self.width = width
+
+    def _route_table(self, track: Track, walls: np.ndarray, mounts, fan: np.ndarray) -> list[np.ndarray]:
+        count = int(math.ceil(track.length_m / self.bin_m))
+        hw = track.half_width_m
+        table = []
+        for b in range(count):
+            s = np.linspace(b, b + 1, 4) * self.bin_m
+            grid = np.array(np.meshgrid(s, np.linspace(-0.7, 0.7, 5) * hw, np.linspace(-0.5, 0.5, 5)))
+            s_g, d_g, e_g = (g.ravel() for g in grid)
+            x, y, centre = track.to_world(s_g, d_g)
+            ox, oy, ang = sensors.beam_origins(x, y, centre + e_g, mounts)
+            ang = (ang[..., None] + fan).reshape(len(s_g), -1)
+            ox = np.repeat(ox, len(fan), axis=-1).reshape(-1)
+            oy = np.repeat(oy, len(fan), axis=-1).reshape(-1)
+            hits = _hit_indices(walls, ox, oy, ang.reshape(-1))
+            hits = np.unique(hits[hits >= 0])
+            near = np.unique(np.clip(np.concatenate([hits - 1, hits, hits + 1]), 0, len(walls) - 1))
+            table.append(near)
+        return table
+
+    def candidates(self, s: torch.Tensor, route: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Wall segments (x1, y1, x2, y2) each [..., K] for cars at along-route s on route."""
+        b = torch.clamp(torch.floor(s / self.bin_m).long(), min=0)
+        b = torch.minimum(b, self.bins[route] - 1)
+        seg = self.segments[self.index[route, b]]  # [..., K, 4]
+        return seg[..., 0], seg[..., 1], seg[..., 2], seg[..., 3]
+
+
+def true_ranges(x: torch.Tensor, y: torch.Tensor, heading: torch.Tensor, walls: tuple[torch.Tensor, ...],
+                near: torch.Tensor, length_m: torch.Tensor, width_m: torch.Tensor,
+                mounts: tuple[sensors.Mount, ...], rays_per_beam: int) -> torch.Tensor:
+    """Noise-free ranges [E, N, B] against the candidate walls and the footprints of the `near` cars [E, N, K]."""
+    ox, oy, ang = sensors.beam_origins(x, y, heading, mounts)
+    segs = walls
+    if near.shape[-1] > 0:
+        cars = sensors.box_edges(*(gather_agents(t, near) for t in (x, y, heading, length_m, width_m)))
+        cars = tuple(c.reshape(*c.shape[:-2], -1) for c in cars)  # [E, N, 4K]
+        segs = tuple(torch.cat([w, c], dim=-1) for w, c in zip(walls, cars, strict=True))
+    return sensors.cast_ranges(ox, oy, ang, segs, rays_per_beam)
+
+
+def full_ranges(x, y, heading, walls: np.ndarray, mounts, rays_per_beam: int) -> torch.Tensor:
+    """Reference: the cast against every wall (no culling, no cars), for tests and the wall index check."""
+    segs = tuple(torch.as_tensor(w, dtype=x.dtype) for w in wall_segments(walls))
+    ox, oy, ang = sensors.beam_origins(x, y, heading, mounts)
+    return sensors.cast_ranges(ox, oy, ang, segs, rays_per_beam)
+
+
+def noisy_ranges(clean: torch.Tensor, noise: torch.Tensor, dropped: torch.Tensor, noise_m: float) -> torch.Tensor:
+    """Readings: clean + noise within the sensor limits; a dropped reading reads the maximum range."""
+    reading = torch.clamp(clean + noise_m * noise, sensors.ULTRASONIC_MIN_M, sensors.ULTRASONIC_MAX_M)
+    return torch.where(dropped, torch.full_like(reading, sensors.ULTRASONIC_MAX_M), reading)
+
+
+def imu_reading(z: torch.Tensor, u: torch.Tensor, params: VehicleParams, gyro_bias: torch.Tensor,
+                noise: torch.Tensor, cfg: SensorConfig) -> torch.Tensor:
+    """[E, N, 3] (a_x, a_y, yaw rate) the IMU reads: hx_imu of the truth + white noise + gyro bias."""
+    clean = hx_imu(z, u, params)
+    scale = torch.tensor([cfg.accel_noise_mps2, cfg.accel_noise_mps2, cfg.gyro_noise_radps], device=z.device)
+    bias = torch.stack([torch.zeros_like(gyro_bias), torch.zeros_like(gyro_bias), gyro_bias], dim=-1)
+    return clean + noise * scale + bias

@@ -7,10 +7,11 @@
   replayed by sequence, other path) and counts drops per reason; `health` is the per-peer view.
 - `LinkEmulator` optionally delays and drops received messages (config `peers.inject_*`, off by
   default) so the HIL fleet can emulate lossy links on a clean loopback network.
-- `fuse_neighbour` age-compensates a neighbour's belief and fuses it with the car's own observation of
-  that neighbour (the front range) by covariance intersection: consensus of two estimates of the same
-  car whose cross-correlation is unknown (both can stem from the same range readings), so CI rather than
-  a Kalman product, which would count shared information twice.
+- `fuse_neighbour` age-compensates a neighbour's belief (its intended acceleration, covariance inflated
+  by the process noise over the age) and fuses it with the car's own observation of that neighbour
+  (own position + front range) by covariance intersection: consensus of two estimates of the same car
+  whose cross-correlation is unknown (the car's own position already used that neighbour's belief),
+  so CI rather than a Kalman product, which would count shared information twice.
 """
 
 from __future__ import annotations
@@ -140,21 +141,20 @@ class LinkEmulator:
         return out, lost
 
 
-def covariance_intersection(
-    mean_a: np.ndarray, info_a: np.ndarray, info_vec_a: np.ndarray, info_b: np.ndarray, info_vec_b: np.ndarray,
-    steps: int = 11,
-) -> tuple[np.ndarray, np.ndarray]:
-    """CI in information form: P^-1 = w A + (1 - w) B, w in [0, 1] minimising det P (grid search)."""
-    best = None
-    for w in np.linspace(0.0, 1.0, steps):
-        info = w * info_a + (1.0 - w) * info_b
-        sign, logdet = np.linalg.slogdet(info)
-        if sign > 0 and (best is None or logdet > best[0]):
-            best = (logdet, info, w * info_vec_a + (1.0 - w) * info_vec_b)
-    if best is None:
-        return mean_a, np.linalg.inv(info_a)
-    cov = np.linalg.inv(best[1])
-    return cov @ best[2], 0.5 * (cov + cov.T)
+def intersect_component(mean: np.ndarray, cov: np.ndarray, index: int, value: float, var: float,
+                        weight: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Fuse an independent estimate (value, var) of component `index` into (mean, cov) by covariance
+    intersection with fixed weight: 1/P' = w/P_ii + (1 - w)/var is consistent whatever the two estimates'
+    correlation (w = 1/2 never claims more than either alone would). The other components follow through
+    their cross-covariances (the Gaussian conditional on the fused component)."""
+    p_ii = cov[index, index]
+    info = weight / p_ii + (1.0 - weight) / var
+    fused_var = 1.0 / info
+    fused = fused_var * (weight * mean[index] / p_ii + (1.0 - weight) * value / var)
+    gain = cov[:, index] / p_ii
+    out_mean = mean + gain * (fused - mean[index])
+    out_cov = cov - np.outer(gain, cov[index, :]) * (1.0 - fused_var / p_ii)
+    return out_mean, 0.5 * (out_cov + out_cov.T)
 
 
 @dataclass(frozen=True)
@@ -178,12 +178,7 @@ def fuse_neighbour(msg: belief_codec.Belief, now_s: float, observed_s: tuple[flo
         s_obs, var_obs = observed_s
         if lap_m is not None:  # express the observation on the same lap as the mean
             s_obs = mean[0] + (s_obs - mean[0] + 0.5 * lap_m) % lap_m - 0.5 * lap_m
-        info_a = np.linalg.inv(cov)
-        info_b = np.zeros((5, 5))
-        info_b[0, 0] = 1.0 / var_obs
-        vec_b = np.zeros(5)
-        vec_b[0] = s_obs / var_obs
-        mean, cov = covariance_intersection(mean, info_a, info_a @ mean, info_b, vec_b)
+        mean, cov = intersect_component(mean, cov, 0, s_obs, var_obs)
     if lap_m is not None:
         mean[0] = mean[0] % lap_m
     return FusedNeighbour(msg.car_id, mean, cov, age, msg.accel_along_mps2, msg.target_speed_mps)

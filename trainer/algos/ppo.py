@@ -124,13 +124,14 @@ class Args:
 
 def make_env(args: Args) -> VecEnv:
     """The simulator's batched env for `args` (belief and DGC switched by the ablation flags)."""
-    from marlcc.trainer import sim
+    from marlcc.trainer.sim.env import FleetEnv, SimConfig
 
     kwargs = dict(args.env_kwargs)
     if args.num_agents is not None:
         kwargs["num_agents"] = args.num_agents
-    return sim.make(args.scenario, num_envs=args.num_envs, seed=args.seed, belief=not args.no_belief,
-                    dgc=not args.no_dgc, device=args.device, **kwargs)
+    config = SimConfig(num_envs=args.num_envs, belief=not args.no_belief, dgc=not args.no_dgc, seed=args.seed,
+                       device=args.device)
+    return FleetEnv(args.scenario, config, **kwargs)
 
 
 class RunningNorm(nn.Module):

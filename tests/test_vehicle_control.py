@@ -1,0 +1,136 @@
+"""Controllers and the safety guard, as pure functions."""
+
+import math
+
+import numpy as np
+import pytest
+
+from marlcc.shared.linearization import output_acceleration
+from marlcc.shared.model import TOY_CAR
+from marlcc.shared.track import testbed as make_testbed
+from marlcc.vehicle import control
+from marlcc.vehicle.config import CaccSection, SafetySection
+from marlcc.vehicle.features import Ahead, Conflict, find_ahead, next_conflict
+from marlcc.vehicle.peers import FusedNeighbour
+from marlcc.vehicle.safety import GuardInputs, SafetyGuard, collision_gap
+
+P = TOY_CAR
+C = CaccSection()
+FREE = Conflict(10.0, 10.0, 0.0, None)
+
+
+def neighbour(car_id, s, v=0.8) -> FusedNeighbour:
+    return FusedNeighbour(car_id, np.array([s, 0.0, 0.0, v, 0.0]), np.eye(5) * 1e-3, 0.05, 0.0, 0.8)
+
+
+@pytest.mark.parametrize("nu", [(0.3, 0.0), (-0.5, 0.2), (0.0, -0.4)])
+def test_feedback_linearization_reproduces_the_virtual_control(nu):
+    track = make_testbed()
+    z = np.array([3.0, 0.02, 0.05, 0.8, 0.3])
+    u = control.to_command(np.array(nu), z, P, track)
+    achieved = output_acceleration(z, u, P, float(track.curvature_at(z[0])))
+    np.testing.assert_allclose(achieved, nu, atol=1e-9)
+
+
+def test_cacc_cruises_to_target_and_keeps_the_time_gap():
+    z = np.array([0.0, 0.0, 0.0, 0.5, 0.0])
+    assert control.cacc_virtual(z, None, FREE, 0.8, 1, P, C)[0] == pytest.approx(C.cruise_gain * 0.3)
+    desired = C.standstill_m + C.headway_s * 0.8
+    at_gap = Ahead(2, desired, 0.0, 0.8, 0.0, 5.0, 1e-3)
+    z = np.array([0.0, 0.0, 0.0, 0.8, 0.0])
+    assert control.cacc_virtual(z, at_gap, FREE, 0.8, 1, P, C)[0] == pytest.approx(0.0)
+    too_close = Ahead(2, desired - 0.2, 0.1, 0.7, -0.5, 5.0, 1e-3)
+    a = control.cacc_virtual(z, too_close, FREE, 0.8, 1, P, C)[0]
+    assert a == pytest.approx(-C.gap_gain * 0.2 - C.speed_gain * 0.1 - C.feedforward * 0.5)
+
+
+def test_lane_keeping_pushes_back_to_the_centre():
+    left = control.cacc_virtual(np.array([0.0, 0.1, 0.0, 0.8, 0.0]), None, FREE, 0.8, 1, P, C)
+    right = control.cacc_virtual(np.array([0.0, -0.1, 0.0, 0.8, 0.0]), None, FREE, 0.8, 1, P, C)
+    assert left[1] < 0 < right[1]
+
+
+def test_first_come_first_served_at_the_crossing():
+    track = make_testbed()
+    s_a, s_b = track.conflict_points[0]
+    me = np.array([s_a - 0.8, 0.0, 0.0, 0.8, 0.0])
+    nearer = [neighbour(2, s_b - 0.4)]  # reaches its pass of the crossing first
+    conflict = next_conflict(me, nearer, track)
+    assert conflict.distance_m == pytest.approx(0.8, abs=1e-6) and conflict.other_id == 2
+    assert control.must_yield(conflict, 1, C)
+    assert control.cacc_virtual(me, None, conflict, 0.8, 1, P, C)[0] < -0.5
+    later = next_conflict(me, [neighbour(2, s_b - 1.5)], track)
+    assert not control.must_yield(later, 1, C)
+
+
+def test_find_ahead_wraps_the_lap():
+    track = make_testbed()
+    own = np.array([track.length_m - 0.3, 0.0, 0.0, 0.8, 0.0])
+    ahead = find_ahead(own, [neighbour(2, 0.6, v=0.5), neighbour(3, 5.0)], track, P)
+    assert ahead.car_id == 2 and ahead.gap_m == pytest.approx(0.9 - P.length_m)
+    assert ahead.closing_speed_mps == pytest.approx(0.3)
+
+
+def guard() -> SafetyGuard:
+    return SafetyGuard(SafetySection(), P)
+
+
+def healthy(**kw) -> GuardInputs:
+    return GuardInputs(**({"speed_mps": 0.8, "estimator_valid": True, "imu_age_s": 0.01, "ranges_age_s": 0.05} | kw))
+
+
+def test_guard_passes_a_healthy_command_within_rate_limits():
+    g = guard()
+    out = g.apply(0.5, 0.1, healthy(), 0.05)
+    assert out.state == "ok"
+    assert out.speed_mps == pytest.approx(SafetySection().speed_rate_mps2 * 0.05)  # rise limited from rest
+    assert out.steering_rad == pytest.approx(0.1)
+    out = g.apply(0.5, -0.4, healthy(), 0.05)
+    assert out.steering_rad == pytest.approx(0.1 - SafetySection().steer_rate_radps * 0.05)
+
+
+@pytest.mark.parametrize("inputs, state", [
+    (healthy(estimator_valid=False), "estimator_invalid"),
+    (healthy(imu_age_s=1.0), "imu_stale"),
+    (healthy(ranges_age_s=math.inf), "ranges_stale"),
+])
+def test_guard_brings_the_car_to_a_controlled_stop(inputs, state):
+    g = guard()
+    g.last_speed_mps, g.last_steering_rad = 1.0, 0.2
+    speeds = []
+    for _ in range(30):
+        out = g.apply(1.0, -0.3, inputs, 0.05)
+        assert out.state == state and out.steering_rad == pytest.approx(0.2)
+        speeds.append(out.speed_mps)
+    decel = SafetySection().stop_decel_mps2
+    assert speeds[0] == pytest.approx(1.0 - decel * 0.05)
+    assert speeds[-1] == 0.0 and all(b <= a for a, b in zip(speeds, speeds[1:], strict=False))
+
+
+def test_guard_zeroes_nonfinite_commands():
+    g = guard()
+    out = g.apply(float("nan"), 0.0, healthy(), 0.05)
+    assert out.state == "nonfinite" and math.isfinite(out.speed_mps) and out.speed_mps == 0.0
+    assert g.counts["nonfinite"] == 1
+
+
+def test_guard_brakes_on_time_to_collision_and_min_gap():
+    g = guard()
+    g.last_speed_mps = 0.8
+    out = g.apply(0.8, 0.0, healthy(ahead_gap_m=0.4, ahead_closing_mps=0.8), 0.05)  # TTC 0.5 s < 0.6 s
+    assert out.state == "ttc_brake" and out.speed_mps == 0.0
+    out = g.apply(0.8, 0.0, healthy(ahead_gap_m=0.05, ahead_closing_mps=0.0), 0.05)
+    assert out.state == "min_gap"
+    out = g.apply(0.8, 0.0, healthy(ahead_gap_m=1.0, ahead_closing_mps=0.1), 0.05)
+    assert out.state == "ok"
+
+
+def test_an_unexplained_front_obstacle_counts_as_standing_still():
+    # The walls would give 0.9 m; the sensor reads 0.35 m and no belief explains it.
+    gap, closing = collision_gap(healthy(front_range_m=0.35, front_expected_m=0.9))
+    assert gap == 0.35 and closing == 0.8
+    # The same reading when the walls explain it is no obstacle.
+    assert collision_gap(healthy(front_range_m=0.9, front_expected_m=0.95))[0] == math.inf
+    # Explained by the car ahead: the measured gap with the belief's closing speed.
+    assert collision_gap(healthy(front_range_m=0.5, front_expected_m=2.0, ahead_gap_m=0.6,
+                                 ahead_closing_mps=0.1)) == (0.5, 0.1)

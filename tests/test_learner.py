@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -75,7 +76,7 @@ class LinePlatoon:
         done = self.t >= self.horizon
         info = {"collisions": (self.z[..., 2].abs() > 1.5).any(-1).float(),
                 "final_steps": torch.full((self.num_envs,), 40.0),
-                "spacing_error": self.z[..., 0].clone(), "lateral_offset": self.z[..., 2].clone()}
+                "spacing_error": self.z[..., 0].abs().mean(-1)}
         if done.any():
             self.z[done] = self._fresh(int(done.sum()))
             self.t[done] = 0
@@ -193,10 +194,27 @@ def test_evaluation_metrics_follow_the_episode():
         ret += r.team_reward
     episodes = evaluate.run_episodes(env, zero, episodes=2, seed=4)
     assert len(episodes) == 2 and all(ep["steps"] == 40 for ep in episodes)
-    rms = torch.stack(spacing).pow(2).mean((0, 2)).sqrt()
+    rms = torch.stack(spacing).pow(2).mean(0).sqrt()
     assert sorted(ep["spacing_error_rms_m"] for ep in episodes) == pytest.approx(sorted(rms.tolist()), rel=1e-6)
     assert sorted(ep["return"] for ep in episodes) == pytest.approx(sorted(ret.tolist()), rel=1e-5)
     agg = evaluate.aggregate(episodes)
     assert agg["episodes"] == 2 and agg["collision_free_episodes"] == sum(ep["collisions"] == 0 for ep in episodes)
     assert agg["final_steps"]["mean"] == 40.0
-    assert "lane_deviation_max_m" in agg and "string_stability_max_gain" in agg
+
+
+def test_trajectory_metrics_on_a_hand_made_platoon():
+    geo = evaluate.FleetGeometry(lap_m=12.0, length_m=0.5, standstill_m=0.3, headway_s=0.6,
+                                 conflict_points=((0.0, 6.0),), zone_m=0.4)
+    t = np.arange(50) * 0.1
+    s = (np.array([0.0, 4.0, 8.0]) + 1.0 * t[:, None]) % 12.0  # three cars 4 m apart at 1 m/s
+    d = np.tile([0.01, -0.02, 0.03], (50, 1))
+    truth = np.stack([s, d, np.ones_like(s)], -1)
+    m = evaluate.trajectory_metrics(truth, geo)
+    assert m["spacing_error_rms_m"] == pytest.approx(4.0 - 0.5 - (0.3 + 0.6))  # gap 3.5, desired 0.9
+    assert m["min_gap_m"] == pytest.approx(3.5)
+    assert m["string_stability_max_gain"] == pytest.approx(1.0)
+    assert m["lane_deviation_max_m"] == pytest.approx(0.03)
+    assert m["crossing_conflicts"] == 0
+    s2 = s.copy()
+    s2[:, 1] = (s[:, 0] + 6.0) % 12.0  # car 1 half a lap ahead of car 0: both at the crossing at once
+    assert evaluate.trajectory_metrics(np.stack([s2, d, np.ones_like(s)], -1), geo)["crossing_conflicts"] >= 1

@@ -6,16 +6,19 @@ exactly what the car runs), or a classical controller of the simulator (`control
 Episodes run `num_envs` at a time until `episodes` have finished; the env auto-resets.
 
 Per episode: team return, collisions, steps, spacing-error RMS, lane deviation (mean, max |d|),
-string stability (largest spacing-error gain along the platoon), intersection delay. Trajectory
-metrics use `shared.metrics` on the per-step `info` the simulator reports (`spacing_error`,
-`lateral_offset` [E, N]), so the HIL report and this evaluation share the definitions; a metric
-the scenario does not report is None. Human-driven cars are included in the fleet metrics.
+string stability (largest spacing-error gain along the platoon), crossing conflicts, minimum gap.
+The trajectory metrics are computed from the true (s, d, speed) of every car with `shared.metrics`,
+exactly as the HIL report computes them, so simulated and emulated runs compare figure for figure.
+They need a closed one-lane track (testbed, ring); elsewhere only the env's `info` figures are
+reported. Intersection delay is not measured yet (no such figure from the simulator). Human-driven
+cars are included in the fleet metrics, as on the HIL track.
 """
 
 from __future__ import annotations
 
 import argparse
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -25,8 +28,55 @@ from marlcc.shared import metrics
 from marlcc.trainer.env_api import VecEnv
 
 Policy = Callable[[torch.Tensor], torch.Tensor]
-TRAJECTORY_KEYS = ("spacing_error", "lateral_offset", "intersection_delay")
-"""Per-step info entries [E, N] recorded along each episode when the simulator reports them."""
+
+
+@dataclass(frozen=True)
+class FleetGeometry:
+    """What the trajectory metrics need to know about the scenario (closed single-lane tracks)."""
+
+    lap_m: float
+    length_m: float
+    standstill_m: float
+    headway_s: float
+    conflict_points: tuple[tuple[float, float], ...]
+    zone_m: float
+
+
+def fleet_geometry(env: VecEnv) -> FleetGeometry | None:
+    """The geometry of a FleetEnv on a closed one-lane track; None elsewhere (metrics from `info` only)."""
+    sc = getattr(env, "scenario", None)
+    if sc is None or not getattr(sc, "closed", False):
+        return None
+    track = sc.routes[0]
+    length = sc.vehicle.length_m
+    return FleetGeometry(lap_m=track.length_m, length_m=length, standstill_m=sc.standstill_m,
+                         headway_s=sc.time_headway_s, conflict_points=tuple(track.conflict_points),
+                         zone_m=0.5 * (track.lane_width_m + length))
+
+
+def fleet_truth(env: VecEnv) -> np.ndarray | None:
+    """[E, N, 3] true (s, d, speed) of every car before the next step (FleetEnv), else None."""
+    state = getattr(env, "state", None)
+    z = getattr(state, "z", None)
+    return None if z is None else z[..., [0, 1, 3]].detach().double().cpu().numpy()
+
+
+def trajectory_metrics(truth: np.ndarray, geo: FleetGeometry) -> dict[str, Any]:
+    """Fleet metrics of one episode's truth [T, N, 3] with the HIL report's definitions (shared.metrics)."""
+    s, d, v = truth[..., 0], truth[..., 1], truth[..., 2]
+    gap, _ = metrics.gaps_ahead(s, geo.lap_m, geo.length_m)
+    err = metrics.spacing_error(gap, v, geo.standstill_m, geo.headway_s)
+    gains = metrics.string_stability_gains(err, metrics.platoon_order(s[0], geo.lap_m))
+    mean_dev, max_dev = metrics.lane_deviation(d)
+    return {
+        "spacing_error_rms_m": float(metrics.rms(err)),
+        "min_gap_m": metrics.finite_or_none(float(np.nanmin(gap))),
+        "string_stability_max_gain": float(np.nanmax(gains)) if np.any(np.isfinite(gains)) else None,
+        "lane_deviation_mean_m": mean_dev,
+        "lane_deviation_max_m": max_dev,
+        "crossing_conflicts": metrics.crossing_conflicts(s, geo.conflict_points, geo.lap_m, geo.zone_m),
+        "mean_speed_mps": float(np.mean(v)),
+    }
 
 
 def actor_policy(actor: torch.nn.Module, action_scale: torch.Tensor) -> Policy:
@@ -60,60 +110,49 @@ def controller_policy(env: VecEnv, name: str) -> Policy:
     return lambda obs: fn(name)
 
 
-def _episode_summary(ret: float, steps: int, collisions: float, traj: dict[str, list[np.ndarray]],
-                     final: dict[str, float]) -> dict[str, Any]:
-    out: dict[str, Any] = {"return": ret, "steps": steps, "collisions": collisions}
-    spacing = np.stack(traj["spacing_error"]) if traj.get("spacing_error") else None  # [T, N]
-    out["spacing_error_rms_m"] = float(metrics.rms(spacing)) if spacing is not None else None
-    if spacing is not None and spacing.shape[1] > 1:
-        # platoon order: agents in index order follow each other (the simulator numbers cars along the lane)
-        gains = metrics.string_stability_gains(spacing, list(range(spacing.shape[1])))
-        finite = gains[np.isfinite(gains)]
-        out["string_stability_max_gain"] = float(finite.max()) if finite.size else None
-    else:
-        out["string_stability_max_gain"] = None
-    if traj.get("lateral_offset"):
-        mean_d, max_d = metrics.lane_deviation(np.stack(traj["lateral_offset"]))
-        out["lane_deviation_mean_m"], out["lane_deviation_max_m"] = mean_d, max_d
-    else:
-        out["lane_deviation_mean_m"] = out["lane_deviation_max_m"] = None
-    out["intersection_delay_s"] = final.get("intersection_delay_s", final.get("intersection_delay"))
-    for key, val in final.items():
-        out.setdefault(f"final_{key}", val)
-    return out
-
-
 def run_episodes(env: VecEnv, policy: Policy, episodes: int, seed: int, max_steps: int = 100_000
                  ) -> list[dict[str, Any]]:
-    """Run `policy` until `episodes` episodes have finished; one metrics dict per episode."""
+    """Run `policy` until `episodes` episodes have finished; one metrics dict per episode.
+
+    Each dict: return (team), steps, collisions (car-steps in collision), the env's `final_*`
+    summaries, and the trajectory metrics of `trajectory_metrics` where the scenario allows them
+    (else `spacing_error_rms_m` from the env's per-step fleet mean `info["spacing_error"]`).
+    """
     E = env.num_envs
+    geo = fleet_geometry(env)
     nxt = env.reset(seed=seed)
-    ret = torch.zeros(E, dtype=torch.float64)
-    coll = torch.zeros(E, dtype=torch.float64)
-    steps = torch.zeros(E, dtype=torch.long)
-    traj: list[dict[str, list[np.ndarray]]] = [{k: [] for k in TRAJECTORY_KEYS} for _ in range(E)]
-    done_episodes: list[dict[str, Any]] = []
+    ret = np.zeros(E)
+    coll = np.zeros(E)
+    steps = np.zeros(E, dtype=int)
+    truth: list[list[np.ndarray]] = [[] for _ in range(E)]
+    spacing: list[list[float]] = [[] for _ in range(E)]
+    finished: list[dict[str, Any]] = []
     for _ in range(max_steps):
+        before = fleet_truth(env) if geo is not None else None
         result = env.step(policy(nxt.obs))
-        ret += result.team_reward.double()
-        coll += result.info["collisions"].double()
+        ret += result.team_reward.double().cpu().numpy()
+        coll += result.info["collisions"].double().cpu().numpy()
         steps += 1
-        for key in TRAJECTORY_KEYS:
-            val = result.info.get(key)
-            if torch.is_tensor(val) and val.dim() == 2:
-                arr = val.detach().double().numpy()
-                for e in range(E):
-                    traj[e][key].append(arr[e])
+        fleet_spacing = result.info.get("spacing_error")
+        for e in range(E):
+            if before is not None:
+                truth[e].append(before[e])
+            if torch.is_tensor(fleet_spacing) and fleet_spacing.dim() == 1:
+                spacing[e].append(float(fleet_spacing[e]))
         for e in torch.nonzero(result.done).flatten().tolist():
-            final = {k[len("final_"):]: float(v[e]) for k, v in result.info.items()
-                     if k.startswith("final_") and torch.is_tensor(v) and v.dim() == 1}
-            done_episodes.append(_episode_summary(float(ret[e]), int(steps[e]), float(coll[e]), traj[e], final))
-            ret[e], coll[e], steps[e] = 0.0, 0.0, 0
-            traj[e] = {k: [] for k in TRAJECTORY_KEYS}
-            if len(done_episodes) >= episodes:
-                return done_episodes
+            ep: dict[str, Any] = {"return": float(ret[e]), "steps": int(steps[e]), "collisions": float(coll[e])}
+            ep.update({k: float(v[e]) for k, v in result.info.items()
+                       if k.startswith("final_") and torch.is_tensor(v) and v.dim() == 1})
+            if geo is not None and truth[e]:
+                ep.update(trajectory_metrics(np.stack(truth[e]), geo))
+            elif spacing[e]:
+                ep["spacing_error_rms_m"] = float(metrics.rms(np.array(spacing[e])))
+            finished.append(ep)
+            ret[e], coll[e], steps[e], truth[e], spacing[e] = 0.0, 0.0, 0, [], []
+            if len(finished) >= episodes:
+                return finished
         nxt = result
-    raise RuntimeError(f"only {len(done_episodes)} of {episodes} episodes finished in {max_steps} steps")
+    raise RuntimeError(f"only {len(finished)} of {episodes} episodes finished in {max_steps} steps")
 
 
 def aggregate(episodes: list[dict[str, Any]]) -> dict[str, Any]:
@@ -164,8 +203,8 @@ def format_report(report: dict[str, Any]) -> str:
     agg = report["aggregate"]
     lines = [f"{report['policy']} on {report['scenario']}: {agg['episodes']} episodes, "
              f"{agg['collision_free_episodes']} collision-free, {agg['collisions_total']:g} collisions in total"]
-    for key in ("return", "collisions", "steps", "spacing_error_rms_m", "lane_deviation_mean_m",
-                "lane_deviation_max_m", "string_stability_max_gain", "intersection_delay_s"):
+    for key in ("return", "collisions", "steps", "spacing_error_rms_m", "min_gap_m", "lane_deviation_mean_m",
+                "lane_deviation_max_m", "string_stability_max_gain", "crossing_conflicts", "mean_speed_mps"):
         s = agg.get(key)
         if s and s["mean"] is not None:
             lines.append(f"  {key:<27} mean {s['mean']:10.4g}  median {s['median']:10.4g}  "

@@ -63,10 +63,11 @@ def test_replayed_sequence_is_dropped():
     assert t.drops["replayed"] == 2 and t.peers[2].latest.seq == 5
 
 
-def test_own_messages_are_ignored_but_not_counted_as_drops():
+def test_own_messages_are_ignored_but_an_impostor_on_our_key_is_forged():
     t = table()
     assert t.ingest(key(1), belief.encode(message(car_id=1)), NOW) == "own"
     assert sum(t.drops.values()) == 0 and t.peers == {}
+    assert t.ingest(key(1), belief.encode(message(car_id=4)), NOW) == "forged"
 
 
 def test_link_emulator_off_passes_everything_at_once():

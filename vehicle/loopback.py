@@ -101,12 +101,12 @@ class LoopbackWorld:
         self._thread: threading.Thread | None = None
         self._pulses: dict[int, dict[int, int]] = {c.car_id: {} for c in self.cars}
 
-    def config(self, car: LoopbackCar, **sections: dict[str, Any]) -> car_config.CarConfig:
-        """A config for `car` pointing at its ptys (extra sections/keys merged in)."""
+    def config(self, loop_car: LoopbackCar, **sections: dict[str, Any]) -> car_config.CarConfig:
+        """A config for `loop_car` pointing at its ptys (extra sections/keys merged in)."""
         data: dict[str, Any] = {
-            "car": {"id": car.car_id, "track": self.track.name, "start_s_m": float(car.z[0])},
-            "devices": {"imu": car.imu.path, "motor": car.motor.path,
-                        "ultrasonic": {m: d.path for m, d in car.ranges.items()}, "reconnect_s": 0.1},
+            "car": {"id": loop_car.car_id, "track": self.track.name, "start_s_m": float(loop_car.z[0])},
+            "devices": {"imu": loop_car.imu.path, "motor": loop_car.motor.path,
+                        "ultrasonic": {m: d.path for m, d in loop_car.ranges.items()}, "reconnect_s": 0.1},
         }
         for name, values in sections.items():
             data[name] = {**data.get(name, {}), **values}

@@ -75,13 +75,13 @@ class PeerTable:
         key_id = topics.BELIEF.car_id(key, self.fleet)
         if key_id is None:
             return self.drop("bad_key")
-        if key_id == self.own_id:
-            return "own"  # our own publication looped back: not a drop
         msg = belief_codec.decode(payload)
         if isinstance(msg, belief_codec.DecodeError):
             return self.drop("malformed")
         if msg.car_id != key_id:
             return self.drop("forged")
+        if key_id == self.own_id:
+            return "own"  # our own publication looped back: not a drop
         age = now_s - msg.stamp_s
         if age > self.stale_after_s:
             return self.drop("stale")

@@ -198,6 +198,11 @@ class ProcStats:
             pass
 
 
+def _own_cpu_s() -> float:
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
 class Monitor:
     """The launcher's Zenoh session: status and belief of every car into ring buffers (callbacks only append)."""
 
@@ -267,6 +272,7 @@ class FleetResult:
     end_reason: str
     exit_code: int
     world_cpu_s: float
+    """CPU seconds of the launcher (world, emulators, monitor) while driving."""
     world_rss_peak_mb: float
     overrun_steps: int
     """World steps dropped because the loop fell behind real time."""
@@ -403,6 +409,7 @@ class Fleet:
         ready_index = 0
         next_view = start_mono
         steps_done = 0
+        world_cpu_start = _own_cpu_s()
         overrun_steps = 0
         late_ticks = 0
         end_reason, exit_code = "duration", EXIT_OK
@@ -443,6 +450,7 @@ class Fleet:
                             inj.origin_s = elapsed
                         for st in self.proc_stats:
                             st.cpu_s_start = st.cpu_s_end
+                        world_cpu_start = _own_cpu_s()
                     if ready_mono is None and elapsed > opts.startup_timeout_s:
                         silent = [r.car for r in self.records if not r.status_count]
                         end_reason = f"cars {silent} published no status within {opts.startup_timeout_s:.0f} s"
@@ -472,7 +480,7 @@ class Fleet:
         return FleetResult(
             options=opts, world=self.world, cars=self.records, proc_stats=self.proc_stats,
             ready_wall_s=ready_wall, ready_index=ready_index, end_reason=end_reason, exit_code=exit_code,
-            world_cpu_s=usage.ru_utime + usage.ru_stime, world_rss_peak_mb=usage.ru_maxrss / 1024.0,
+            world_cpu_s=_own_cpu_s() - world_cpu_start, world_rss_peak_mb=usage.ru_maxrss / 1024.0,
             overrun_steps=overrun_steps, late_ticks=late_ticks, device_stats=self.device_stats(),
         )
 

@@ -71,14 +71,14 @@ def collect(fleet: Fleet) -> list[CarView]:
             mean = rec.beliefs[-1][2]
             e = metrics.belief_error(mean, np.array([s[car], d[car], 0.0, 0.0, 0.0]), track.length_m)
             err = 100.0 * float(np.hypot(e[0], e[1]))
-        peers = status_value(rec.status, "peers_heard", "peers.heard", "peers_alive")
-        if isinstance(peers, list | dict):
-            peers = len(peers)
+        heard = status_value(rec.status, "peers.heard")
+        peers = sum(bool(h.get("alive")) for h in heard) if isinstance(heard, list) else None
+        lag = status_value(rec.status, "loop.lag_s")
         rows.append(CarView(
             car=car, speed_mps=float(world.x[car, 3]), gap_m=float(gap[car]), lane_offset_cm=100.0 * float(d[car]),
             belief_error_cm=err, peers_heard=peers,
-            loop_lag_ms=status_value(rec.status, "loop_lag_ms", "lag_ms", "loop.lag_ms"),
-            guard=status_value(rec.status, "guard", "guard_state", "safety.state"),
+            loop_lag_ms=None if lag is None else 1000.0 * lag,
+            guard=status_value(rec.status, "guard.state"),
             stopped=bool(world.stopped[car]),
         ))
     return rows

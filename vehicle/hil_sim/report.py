@@ -90,17 +90,18 @@ def status_value(status: dict, *keys: str) -> Any:
 
 
 def message_counts(rec: CarRecord) -> dict[str, Any]:
-    """Sent/received/dropped as the car reports them, and what the monitor heard of its beliefs."""
+    """Beliefs sent (the span of sequence numbers the monitor heard: seq rises by one per message), received and
+    dropped as the car's status counts them (peers.accepted, the sum of peers.drops), and the monitor's own view."""
     st = rec.status
     seqs = [b[4] for b in rec.beliefs]
-    heard = len(seqs)
     span = (max(seqs) - min(seqs) + 1) if seqs else 0
+    drops = status_value(st, "peers.drops")
     return {
-        "sent": status_value(st, "messages.sent", "sent", "beliefs_sent"),
-        "received": status_value(st, "messages.received", "received", "beliefs_received"),
-        "dropped": status_value(st, "messages.dropped", "dropped", "beliefs_dropped"),
-        "monitor_heard": heard,
-        "monitor_missed": max(0, span - heard),
+        "sent": span,
+        "received": status_value(st, "peers.accepted"),
+        "dropped": sum(drops.values()) if isinstance(drops, dict) else None,
+        "dropped_by_reason": {k: v for k, v in drops.items() if v} if isinstance(drops, dict) else None,
+        "monitor_heard": len(seqs),
         "monitor_bad": rec.bad_messages,
     }
 
@@ -187,13 +188,14 @@ def build_report(result: FleetResult) -> dict[str, Any]:
         cpu = (stats.cpu_s_end - stats.cpu_s_start) / driven_s if stats and driven_s > 0 else None
         per_car[i].update({
             "messages": message_counts(rec),
-            "missed_deadlines": status_value(st, "missed_deadlines", "loop.missed_deadlines", "rate.missed"),
-            "loop_lag_ms": status_value(st, "loop_lag_ms", "lag_ms", "loop.lag_ms"),
+            "missed_deadlines": status_value(st, "loop.missed_deadlines"),
+            "loop_max_lag_ms": _r(1000.0 * lag, 2) if (lag := status_value(st, "loop.max_lag_s")) is not None else None,
+            "guard_counts": status_value(st, "guard.counts"),
             "status_messages": rec.status_count,
             "cpu_percent": _r(100.0 * cpu, 1) if cpu is not None else None,
             "rss_mb": _r(stats.rss_peak_mb, 1) if stats else None,
             "exit_code": rec.exit_code,
-            "last_status": st,
+            "estimator": status_value(st, "estimator"),
         })
     scored = [b for b in beliefs.values() if b.get("samples")]
     report["belief"] = {

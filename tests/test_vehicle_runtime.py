@@ -1,0 +1,156 @@
+"""The runtime end to end on pty loopback devices and loopback Zenoh: nothing but bytes in, commands out."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from marlcc.shared import belief, topics
+from marlcc.vehicle.loopback import LoopbackWorld
+from marlcc.vehicle.peers import zenoh_config
+from marlcc.vehicle.ratekeeper import RateKeeper
+from marlcc.vehicle.recorder import Recorder, read_log
+from marlcc.vehicle.runtime import Runtime
+
+pytestmark = pytest.mark.timeout(120)
+
+
+class Running:
+    """A runtime ticking in its own thread until stopped."""
+
+    def __init__(self, runtime: Runtime) -> None:
+        self.runtime = runtime.open()
+        self.thread = threading.Thread(target=runtime.run, daemon=True)
+        self.thread.start()
+
+    def stop(self) -> None:
+        self.runtime.stop_event.set()
+        self.thread.join(timeout=5.0)
+        self.runtime.close()
+
+
+def wait_for(condition, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_two_runtimes_exchange_beliefs_and_bad_messages_are_dropped(tmp_path):
+    world = LoopbackWorld([0.5, 1.9], seed=1).start()
+    ports = ["tcp/127.0.0.1:27481", "tcp/127.0.0.1:27482"]
+    cars = []
+    try:
+        for i, car in enumerate(world.cars):
+            cfg = world.config(car, car={"fleet": "pair"}, zenoh={"listen": [ports[i]], "connect": ports[:i]},
+                               record={"directory": str(tmp_path)})
+            cars.append(Running(Runtime(cfg)))
+        first, second = (c.runtime for c in cars)
+        assert wait_for(lambda: first.table.accepted > 20 and second.table.accepted > 20, 10.0)
+        assert first.table.peers[2].latest.car_id == 2 and second.table.peers[1].latest.car_id == 1
+        # The belief car 1 holds of car 2 is near where car 2 believes itself, and it is the car ahead.
+        assert first.brain.ahead is not None and first.brain.ahead.car_id == 2
+        own2 = second.brain.estimator.mean[0]
+        assert abs(first.table.peers[2].latest.mean[0] - own2) < 0.2
+
+        # A hostile or broken peer: forged, stale, replayed and malformed messages on the fleet's keys.
+        attacker = zenoh.open(zenoh_config([], ports, False))
+        try:
+            time.sleep(0.5)
+            good = first.table.peers[2].latest
+            bad = [
+                (topics.BELIEF.key("pair", 2), belief.encode(belief.Belief(
+                    car_id=7, seq=10**6, stamp_s=time.time(), mean=good.mean, cov=good.cov))),  # forged sender
+                (topics.BELIEF.key("pair", 5), belief.encode(belief.Belief(
+                    car_id=5, seq=1, stamp_s=time.time() - 10.0, mean=good.mean, cov=good.cov))),  # stale
+                (topics.BELIEF.key("pair", 2), belief.encode(good)),  # replayed: an old sequence number
+                (topics.BELIEF.key("pair", 6), b"\x01\x02garbage"),  # malformed
+            ]
+            before = {r: dict(c.runtime.table.drops) for r, c in enumerate(cars)}
+            ticks_before = first.rate.index
+            for key, payload in bad:
+                attacker.put(key, payload)
+            assert wait_for(lambda: all(
+                c.runtime.table.drops[r] > before[i][r] for i, c in enumerate(cars)
+                for r in ("forged", "stale", "malformed")) and first.table.drops["replayed"] > before[0]["replayed"],
+                5.0), [c.runtime.table.drops for c in cars]
+        finally:
+            attacker.close()
+        assert 5 not in first.table.peers and 6 not in first.table.peers and 7 not in first.table.peers
+        assert wait_for(lambda: first.rate.index > ticks_before + 10, 3.0)  # still running
+        assert all(c.thread.is_alive() for c in cars)
+    finally:
+        for c in cars:
+            c.stop()
+        world.close()
+
+
+def test_imu_unplugged_mid_run_gives_a_controlled_stop_and_the_loop_keeps_running(tmp_path):
+    world = LoopbackWorld([0.5], seed=2).start()
+    car = world.cars[0]
+    cfg = world.config(car, zenoh={"listen": ["tcp/127.0.0.1:27491"]}, record={"directory": str(tmp_path)})
+    running = Running(Runtime(cfg))
+    rt = running.runtime
+    try:
+        assert wait_for(lambda: car.commands and car.commands[-1][1] > 0.5, 10.0), "the car never got going"
+        unplugged_at = world.t
+        car.imu.close()
+        limit = cfg.safety.imu_stale_s + 0.8 / cfg.safety.stop_decel_mps2 + 0.3  # detect + ramp + slack
+        assert wait_for(lambda: car.commands[-1][1] == 0.0, limit + 2.0)
+        stopped = next(t for t, speed, _ in car.commands if t > unplugged_at and speed == 0.0)
+        assert stopped - unplugged_at <= limit
+        speeds = [s for t, s, _ in car.commands if t > unplugged_at + cfg.safety.imu_stale_s + 0.1]
+        assert all(b <= a + 1e-9 for a, b in zip(speeds, speeds[1:], strict=False))  # ramped, no restart
+        assert rt.last_command.state == "imu_stale"
+        ticks = rt.rate.index
+        assert wait_for(lambda: rt.rate.index > ticks + 10, 3.0) and running.thread.is_alive()
+        assert rt.devices.imu.health().reconnects >= 1
+    finally:
+        running.stop()
+        world.close()
+    # On close the motor got neutral, and the log is complete and replays exactly.
+    assert car.motor_parser.stats.frames > 0
+    log = next(tmp_path.glob("*.mcap"))
+    ticks = [r for topic, r in read_log(log) if topic == "/tick"]
+    assert len(ticks) > 20 and ticks[-1]["command"]["state"] == "imu_stale"
+
+
+def test_rate_keeper_counts_missed_deadlines_and_reports_lag():
+    now = [0.0]
+    slept = []
+
+    def sleep(d):
+        slept.append(d)
+        now[0] += d
+
+    rk = RateKeeper(20.0, clock=lambda: now[0], wall=lambda: 1e9 + now[0], sleep=sleep)
+    t0 = rk.wait()
+    assert t0.index == 0 and t0.lag_s == 0.0
+    now[0] += 0.01  # a 10 ms tick
+    t1 = rk.wait()
+    assert slept[-1] == pytest.approx(0.04) and t1.dt_s == pytest.approx(0.05) and rk.missed_deadlines == 0
+    now[0] += 0.2  # a 200 ms stall: one missed deadline, schedule restarts from now
+    t2 = rk.wait()
+    assert rk.missed_deadlines == 1 and t2.lag_s == pytest.approx(0.15)
+    now[0] += 0.01
+    t3 = rk.wait()
+    assert t3.now_s - t2.now_s == pytest.approx(0.05) and t3.lag_s == 0.0
+
+
+def test_recorder_flushes_so_a_crash_loses_at_most_the_flush_period(tmp_path):
+    path = tmp_path / "run.mcap"
+    rec = Recorder(path, flush_period_s=0.5)
+    rec.write("/config", 0.0, {"config": {}})
+    for k in range(40):  # 2 s of ticks at 20 Hz
+        rec.write("/tick", k * 0.05, {"tick": k, "x": np.arange(3.0)})
+        rec.maybe_flush(k * 0.05)
+    crashed = (tmp_path / "crash.mcap")
+    crashed.write_bytes(path.read_bytes())  # what is on disk now, before close
+    ticks = [r["tick"] for topic, r in read_log(crashed) if topic == "/tick"]
+    assert ticks == list(range(len(ticks))) and len(ticks) >= 40 - 10  # at most 0.5 s (10 ticks) lost
+    rec.close()
+    assert [r["tick"] for t, r in read_log(path) if t == "/tick"] == list(range(40))

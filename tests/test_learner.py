@@ -218,3 +218,35 @@ def test_trajectory_metrics_on_a_hand_made_platoon():
     s2 = s.copy()
     s2[:, 1] = (s[:, 0] + 6.0) % 12.0  # car 1 half a lap ahead of car 0: both at the crossing at once
     assert evaluate.trajectory_metrics(np.stack([s2, d, np.ones_like(s)], -1), geo)["crossing_conflicts"] >= 1
+
+
+@pytest.mark.slow
+def test_cli_train_resume_export_evaluate(tmp_path, capsys):
+    """The whole `marlcc-train` path on the real simulator, tiny: train, resume, export, evaluate the ONNX."""
+    import csv
+    import json
+
+    from marlcc.trainer import cli
+
+    run = tmp_path / "run"
+    base = ["train", "--scenario", "testbed", "--num-envs", "4", "--num-steps", "16", "--seed", "5",
+            "--env", "horizon_s=1.0", "--run-dir", str(run), "--quiet", "--update-epochs", "1"]
+    assert cli.main([*base, "--budget", "64"]) == 0
+    with pytest.raises(SystemExit, match="exists; pass --resume"):
+        cli.main([*base, "--budget", "64"])
+    with pytest.raises(SystemExit, match="different settings.*'seed'"):
+        cli.main([*base, "--budget", "128", "--resume", "--seed", "6"])
+    assert cli.main([*base, "--budget", "128", "--resume"]) == 0
+    rows = list(csv.DictReader((run / "progress.csv").open()))
+    assert [int(r["iteration"]) for r in rows] == [1, 2] and int(rows[-1]["global_step"]) == 128
+    assert any((run / "tb").iterdir())
+    onnx_path = tmp_path / "policy.onnx"
+    assert cli.main(["export", "--checkpoint", str(run / "checkpoint.pt"), "--out", str(onnx_path),
+                     "--check", "1000"]) == 0
+    report_path = tmp_path / "eval.json"
+    assert cli.main(["evaluate", "--onnx", str(onnx_path), "--episodes", "2", "--num-envs", "2",
+                     "--env", "horizon_s=1.0", "--json", str(report_path)]) == 0
+    report = json.loads(report_path.read_text())
+    assert report["scenario"] == "testbed" and report["aggregate"]["episodes"] == 2
+    assert report["episodes"][0]["spacing_error_rms_m"] is not None
+    assert "collision-free" in capsys.readouterr().out

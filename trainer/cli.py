@@ -115,6 +115,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=int, default=1000, help="evaluation seed (distinct from training seeds)")
     ev.add_argument("--no-belief", action="store_true", help="evaluate with the no-belief observation")
     ev.add_argument("--no-dgc", action="store_true", help="evaluate with raw actions (no feedback linearization)")
+    ev.add_argument("--env", dest="env_kwargs", action="append", default=[], metavar="KEY=JSON",
+                    help="scenario keyword, e.g. --env horizon_s=20 (repeatable)")
     ev.add_argument("--json", type=pathlib.Path, help="write per-episode and aggregated metrics here")
 
     pl = sub.add_parser("plot", help=COMMANDS["plot"])
@@ -134,6 +136,10 @@ def build_parser() -> argparse.ArgumentParser:
 CSV_FIELDS = ("iteration", "global_step", "wall_s", "episode_return", "episodes", "episode_collisions",
               "mean_step_reward", "policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac",
               "explained_variance", "frames_per_s", "rollout_s", "update_s", "credit_s", "learning_rate")
+
+
+RESUMABLE_CHANGES = ("total_env_steps", "torch_threads")
+"""Settings a resumed run may change (a larger budget continues training)."""
 
 
 def progress_line(it: int, total: int, stats: dict[str, float], elapsed_s: float, width: int = 24) -> str:
@@ -167,15 +173,17 @@ def cmd_train(ns: argparse.Namespace, out: TextIO = sys.stderr) -> int:
     ckpt_path = run_dir / "checkpoint.pt"
     if ckpt_path.exists() and not ns.resume:
         raise SystemExit(f"marlcc-train: {ckpt_path} exists; pass --resume to continue it or choose --run-dir")
+    ckpt = torch.load(ckpt_path, weights_only=False) if ns.resume and ckpt_path.exists() else None
+    if ckpt is not None:
+        now = dataclasses.asdict(args)
+        diff = {k: (ckpt["args"].get(k), v) for k, v in now.items()
+                if ckpt["args"].get(k) != v and k not in RESUMABLE_CHANGES}
+        if diff:
+            raise SystemExit(f"marlcc-train: --resume with different settings {diff} (checkpoint, now)")
     run_dir.mkdir(parents=True, exist_ok=True)
     learner = ppo.Learner(args)
     wall_offset = 0.0
-    if ns.resume and ckpt_path.exists():
-        ckpt = torch.load(ckpt_path, weights_only=False)
-        now = dataclasses.asdict(args)
-        if ckpt["args"] != now:
-            diff = {k: (ckpt["args"].get(k), v) for k, v in now.items() if ckpt["args"].get(k) != v}
-            raise SystemExit(f"marlcc-train: --resume with different settings {diff} (checkpoint, now)")
+    if ckpt is not None:
         learner.load_state_dict(ckpt)
         wall_offset = ckpt.get("wall_s", 0.0)
         print(f"resumed {ckpt_path} at iteration {learner.iteration}", file=out)
@@ -228,6 +236,7 @@ def cmd_train(ns: argparse.Namespace, out: TextIO = sys.stderr) -> int:
 def cmd_evaluate(ns: argparse.Namespace) -> int:
     from marlcc.trainer import evaluate
 
+    ns.env_kwargs = _parse_env_kwargs(ns.env_kwargs)
     report = evaluate.evaluate_cli(ns)
     print(evaluate.format_report(report))
     if ns.json:

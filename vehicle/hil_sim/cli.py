@@ -29,7 +29,7 @@ def _add_run_arguments(p: argparse.ArgumentParser, spawn: bool) -> None:
     p.add_argument("--seed", type=int, default=0, help="world seed: parameters, noise, dropouts (default 0)")
     p.add_argument("--world-rate", type=float, default=200.0, help="physics rate, Hz (default 200)")
     p.add_argument("--run-dir", type=Path, default=Path("out/fleet-run"),
-                   help="cars' configs, runtime logs and recordings (default out/fleet-run)")
+                   help="configs, runtime logs, recordings, trace.npz of truth and beliefs (default out/fleet-run)")
     p.add_argument("--report", type=Path, help="write the JSON report here")
     p.add_argument("--plot", type=Path, help="write the PNG plot here (trajectories, gaps)")
     p.add_argument("--no-live", action="store_true", help="no live view (a summary line every 10 s instead)")
@@ -72,7 +72,7 @@ def options_from_args(args: argparse.Namespace) -> FleetOptions:
 
 def main(argv: list[str] | None = None) -> int:
     from marlcc.vehicle.hil_sim.liveview import LiveView
-    from marlcc.vehicle.hil_sim.report import build_report, summary_table, write_plot, write_report
+    from marlcc.vehicle.hil_sim.report import build_report, summary_table, write_plot, write_report, write_trace
 
     args = build_parser().parse_args(argv)
     try:
@@ -96,6 +96,7 @@ def main(argv: list[str] | None = None) -> int:
         write_report(report, args.report)
     if args.plot:
         write_plot(result, args.plot)
+    write_trace(result, options.run_dir / "trace.npz")
     print(summary_table(report))
     if result.exit_code:
         print(f"marlcc-hil: {result.end_reason}; exit {result.exit_code}"

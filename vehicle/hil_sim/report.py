@@ -267,6 +267,22 @@ def summary_table(report: dict[str, Any]) -> str:
     return "\n".join(f"| {k:<{width}} | {v} |" for k, v in rows)
 
 
+def write_trace(result: FleetResult, path: str | Path) -> Path:
+    """NPZ of the driving part for offline analysis: truth (t, wall_t, x, u) and every car's beliefs."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    log = result.world.truth
+    rows = slice(result.ready_index, log.size)
+    arrays: dict[str, np.ndarray] = {"t": log.t[rows], "wall_t": log.wall_t[rows], "x": log.x[rows], "u": log.u[rows]}
+    for rec in result.cars:
+        if rec.beliefs:
+            arrays[f"belief{rec.car}_stamp"] = np.array([b[1] for b in rec.beliefs])
+            arrays[f"belief{rec.car}_mean"] = np.stack([b[2] for b in rec.beliefs])
+            arrays[f"belief{rec.car}_cov"] = np.stack([b[3] for b in rec.beliefs])
+    np.savez_compressed(path, **arrays)
+    return path
+
+
 def write_plot(result: FleetResult, path: str | Path) -> Path:
     """PNG: trajectories on the track (walls grey) and bumper gaps over time."""
     import matplotlib

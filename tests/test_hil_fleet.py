@@ -1,0 +1,120 @@
+"""The emulated fleet end to end: `marlcc-hil fleet` with five real runtimes on ptys and loopback Zenoh.
+
+Each run drives 30 s after every car is up (about 45 s of wall time here); assertions are on the JSON
+report. The process table is checked afterwards: every runtime the launcher started has been reaped.
+"""
+
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+HIL = pathlib.Path(sys.executable).parent / "marlcc-hil"
+POLICY = ROOT / "models" / "testbed.onnx"
+SCENARIO = ROOT / "vehicle" / "hil_sim" / "fault_scenarios" / "imu_stuck.toml"
+DRIVE_S = 30
+
+pytestmark = [pytest.mark.fleet, pytest.mark.timeout(240)]
+
+
+def processes_mentioning(text: str) -> list[int]:
+    """Live pids whose command line contains `text` (zombies excluded: they have an empty cmdline)."""
+    out = []
+    for entry in pathlib.Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if text in (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace"):
+                    out.append(int(entry.name))
+            except OSError:
+                pass
+    return out
+
+
+def run_fleet(tmp_path: pathlib.Path, *extra: str, cars: int = 5) -> tuple[int, dict, str]:
+    run_dir = tmp_path / "run"
+    report = tmp_path / "fleet.json"
+    cmd = [str(HIL), "fleet", "--cars", str(cars), "--duration", str(DRIVE_S), "--no-live", "--no-record",
+           "--run-dir", str(run_dir), "--report", str(report), "--plot", str(tmp_path / "fleet.png"), *extra]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=200, cwd=ROOT)
+    assert report.exists(), proc.stdout + proc.stderr
+    assert processes_mentioning(str(run_dir)) == [], "runtime processes left behind"
+    return proc.returncode, json.loads(report.read_text()), proc.stdout + proc.stderr
+
+
+def assert_fleet_drove_safely(report: dict) -> None:
+    run, safety, cars = report["run"], report["safety"], report["cars"]
+    assert run["driven_s"] >= DRIVE_S - 1, run
+    assert safety["collisions"] == 0, safety["collision_events"]
+    assert safety["min_gap_m"] > 0.15
+    for car, c in cars.items():
+        assert c["distance_m"] > 0.25 * DRIVE_S, f"car {car} barely moved: {c['distance_m']} m"
+        assert c["exit_code"] == 0, f"car {car} runtime exit status {c['exit_code']}"
+        assert c["messages"]["received"] > 0 and c["messages"]["sent"] > 10 * DRIVE_S
+    assert report["lane"]["deviation_max_cm"] < 20.0  # the car's side touches the wall at 20 cm
+    assert report["messages"]["dropped"] == 0
+
+
+def test_fleet_cacc_five_cars(tmp_path):
+    code, report, log = run_fleet(tmp_path, "--controller", "cacc")
+    assert code == 0, log
+    assert_fleet_drove_safely(report)
+    assert report["lane"]["deviation_mean_cm"] < 3.0
+    assert report["belief"]["position_error_rms_m"] < 0.10
+    assert 1.0 < report["belief"]["nees_mean"] < 15.0
+    assert report["platoon"]["time_headway_s"]["min"] > 0.6  # never closer than the CACC spacing policy
+    assert report["resources"]["world_overrun_steps"] < 0.02 * DRIVE_S * 200
+    assert (tmp_path / "fleet.png").stat().st_size > 10_000
+
+
+@pytest.mark.skipif(not POLICY.exists(), reason=f"{POLICY} not shipped yet (the learner issue trains it)")
+def test_fleet_policy_five_cars(tmp_path):
+    code, report, log = run_fleet(tmp_path, "--controller", "policy", "--policy", str(POLICY))
+    assert code == 0, log
+    assert report["run"]["controller"] == "policy"
+    assert_fleet_drove_safely(report)
+
+
+def test_fleet_one_imu_stuck(tmp_path):
+    code, report, log = run_fleet(tmp_path, "--controller", "cacc", "--faults", str(SCENARIO))
+    assert code == 0, log
+    assert [(f["car"], f["device"], f["kind"]) for f in report["run"]["faults"]] == [(2, "imu", "stuck")]
+    applied = {car: d["faults_applied"] for car, d in report["devices"].items()}
+    assert applied["2"]["imu"]["stuck"] > 50 * (DRIVE_S - 10)  # ~100 frozen packets a second from 10 s
+    assert all(not v for car, v in applied.items() if car != "2")
+    assert_fleet_drove_safely(report)
+
+    def imu_use(car: str) -> float:
+        est = report["cars"][car]["estimator"]
+        return est["imu_updates"] / est["predicts"]
+
+    # the frozen IMU reached car 2 as bytes only, and its estimator stopped trusting it
+    assert all(imu_use("2") < imu_use(c) - 0.1 for c in report["cars"] if c != "2")
+
+
+def test_ctrl_c_stops_and_reaps_everything(tmp_path):
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen([str(HIL), "fleet", "--cars", "2", "--duration", "120", "--no-live", "--no-record",
+                             "--controller", "cacc", "--run-dir", str(run_dir), "--report", str(tmp_path / "r.json")],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+    try:
+        deadline = time.monotonic() + 60
+        while len(processes_mentioning(str(run_dir))) < 2 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert len(processes_mentioning(str(run_dir))) == 2
+        time.sleep(3.0)
+        os.kill(proc.pid, signal.SIGINT)
+        out, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, out
+    assert processes_mentioning(str(run_dir)) == []
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["run"]["end_reason"] == "signal SIGINT"

@@ -53,6 +53,8 @@ class IdmParams:
     max_accel_mps2: float
     comfort_decel_mps2: float
     exponent: float = 4.0
+    accel_noise_mps2: float = 0.0
+    """1-sigma white noise on the human's acceleration (drawn once per step, so counterfactuals agree)."""
 
 
 class Scenario(ABC):

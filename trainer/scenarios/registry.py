@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 from marlcc.trainer.scenarios.base import Scenario
+from marlcc.trainer.scenarios.intersection import Intersection
+from marlcc.trainer.scenarios.merge import Merge
+from marlcc.trainer.scenarios.ring import Ring
 from marlcc.trainer.scenarios.testbed import Testbed
 
-SCENARIOS: dict[str, type[Scenario]] = {cls.name: cls for cls in (Testbed,)}
+SCENARIOS: dict[str, type[Scenario]] = {cls.name: cls for cls in (Ring, Intersection, Merge, Testbed)}
 
 
 def make(name: str, **kwargs) -> Scenario:

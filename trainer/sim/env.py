@@ -133,6 +133,8 @@ class SimState:
     """[E, 1] per-env range noise scale."""
     delay_scale: torch.Tensor
     """[E] per-env comm delay scale."""
+    human_noise: torch.Tensor
+    """[E, N] standard normal for the humans' acceleration noise of the coming step."""
     ep_return: torch.Tensor
     ep_collisions: torch.Tensor
 
@@ -218,6 +220,7 @@ class FleetEnv:
             wall_front=torch.full(shape, ULTRASONIC_MAX_M, **f32), range_closing=torch.zeros(shape, **f32),
             imu_bias=cfg.sensors.gyro_bias_radps * torch.randn(*shape, generator=self.gen, **f32),
             noise_scale=rel(cfg.sensor_noise_rel, (count, 1)), delay_scale=rel(cfg.delay_rel, (count,)),
+            human_noise=torch.randn(*shape, generator=self.gen, **f32),
             ep_return=torch.zeros(count, **f32), ep_collisions=torch.zeros(count, **f32),
         )
         return state, params
@@ -263,6 +266,7 @@ class FleetEnv:
         self.tick += 1
         self._respawn_exits()
         self._sense_and_believe()
+        st.human_noise = torch.randn(st.human_noise.shape, generator=self.gen, device=self.device)
         done = st.t >= sc.horizon_steps
         if self.config.terminate_on_collision:
             done = done | ev["collided"].any(-1)
@@ -319,10 +323,13 @@ class FleetEnv:
         idm = sc.idm
         along = features.idm_accel(gap, v, closing, present.float(), idm.desired_speed_mps, idm.time_headway_s,
                                    idm.standstill_m, idm.max_accel_mps2, idm.comfort_decel_mps2, idm.exponent)
+        safe = along
+        along = along + idm.accel_noise_mps2 * st.human_noise
         if bool(st.scripted.any()):
             t_s = (st.t.float() * sc.dt_s).cpu().numpy()
             profile = torch.as_tensor(sc.scripted_speed(t_s), dtype=torch.float32, device=self.device)
-            along = torch.where(st.scripted, features.cruise_accel(v, profile.unsqueeze(-1), 2.0), along)
+            scripted = torch.minimum(features.cruise_accel(v, profile.unsqueeze(-1), 2.0), safe)
+            along = torch.where(st.scripted, scripted, along)
         along = along.clamp(-sc.vehicle.max_accel_mps2, sc.vehicle.max_accel_mps2)
         return torch.stack([along, self._assist_lateral(st.z, raw=False)], dim=-1)
 

@@ -81,14 +81,21 @@ def _hit_indices(walls: np.ndarray, ox: np.ndarray, oy: np.ndarray, ang: np.ndar
     return np.where(dist[np.arange(len(ox)), best] <= sensors.ULTRASONIC_MAX_M, best, -1)
 
 
+_TABLES: dict[tuple, list[list[np.ndarray]]] = {}
+"""Candidate tables by geometry (building one takes seconds; envs of the same scenario share it)."""
+
+
 class WallIndex:
     """Candidate walls per (route, along-track bin): every segment a beam hits from poses in the lane."""
 
     def __init__(self, scenario: Scenario, walls: np.ndarray, mounts: tuple[sensors.Mount, ...],
                  device: torch.device, bin_m: float | None = None) -> None:
         self.bin_m = bin_m or 0.5 * min(r.lane_width_m for r in scenario.routes)
-        fan = np.linspace(-1.5, 1.5, 7) * sensors.ULTRASONIC_BEAM_HALF_ANGLE_RAD
-        tables = [self._route_table(track, walls, mounts, fan) for track in scenario.routes]
+        key = (scenario.routes, mounts, self.bin_m, walls.tobytes())
+        if key not in _TABLES:
+            fan = np.linspace(-1.5, 1.5, 7) * sensors.ULTRASONIC_BEAM_HALF_ANGLE_RAD
+            _TABLES[key] = [self._route_table(track, walls, mounts, fan) for track in scenario.routes]
+        tables = _TABLES[key]
         self.bins = torch.tensor([len(t) for t in tables], device=device)
         width = max(len(c) for t in tables for c in t)
         padded = np.vstack([walls, np.array(FAR_SEGMENT)[None, :]])
@@ -102,22 +109,22 @@ class WallIndex:
         self.width = width
 
     def _route_table(self, track: Track, walls: np.ndarray, mounts, fan: np.ndarray) -> list[np.ndarray]:
+        """Per bin: the walls hit by 7 rays per beam from a 3 x 3 x 3 grid of poses (s, d, e_psi) in the bin."""
         count = int(math.ceil(track.length_m / self.bin_m))
         hw = track.half_width_m
+        grid = np.array(np.meshgrid(np.arange(count), np.array([0.0, 0.5, 1.0]), np.array([-0.6, 0.0, 0.6]) * hw,
+                                    np.array([-0.4, 0.0, 0.4]), indexing="ij"))
+        b_g, frac, d_g, e_g = (g.reshape(count, -1) for g in grid)
+        x, y, centre = track.to_world(((b_g + frac) * self.bin_m).ravel(), d_g.ravel())
+        ox, oy, ang = sensors.beam_origins(x, y, centre + e_g.ravel(), mounts)  # [P, B]
+        ang = (ang[..., None] + fan).reshape(count, -1)
+        ox = np.repeat(ox, len(fan), axis=-1).reshape(count, -1)
+        oy = np.repeat(oy, len(fan), axis=-1).reshape(count, -1)
+        hits = np.concatenate([_hit_indices(walls, ox[c], oy[c], ang[c])[None] for c in range(count)])
         table = []
-        for b in range(count):
-            s = np.linspace(b, b + 1, 4) * self.bin_m
-            grid = np.array(np.meshgrid(s, np.linspace(-0.7, 0.7, 5) * hw, np.linspace(-0.5, 0.5, 5)))
-            s_g, d_g, e_g = (g.ravel() for g in grid)
-            x, y, centre = track.to_world(s_g, d_g)
-            ox, oy, ang = sensors.beam_origins(x, y, centre + e_g, mounts)
-            ang = (ang[..., None] + fan).reshape(len(s_g), -1)
-            ox = np.repeat(ox, len(fan), axis=-1).reshape(-1)
-            oy = np.repeat(oy, len(fan), axis=-1).reshape(-1)
-            hits = _hit_indices(walls, ox, oy, ang.reshape(-1))
-            hits = np.unique(hits[hits >= 0])
-            near = np.unique(np.clip(np.concatenate([hits - 1, hits, hits + 1]), 0, len(walls) - 1))
-            table.append(near)
+        for row in hits:
+            row = np.unique(row[row >= 0])
+            table.append(np.unique(np.clip(np.concatenate([row - 1, row, row + 1]), 0, len(walls) - 1)))
         return table
 
     def candidates(self, s: torch.Tensor, route: torch.Tensor) -> tuple[torch.Tensor, ...]:

@@ -1,0 +1,107 @@
+import copy
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import marlcc.trainer  # noqa: F401  registers torch with shared.xp
+from marlcc.shared import estimation
+from marlcc.shared.model import TOY_CAR, Randomization, randomize
+from marlcc.shared.observation import LAYOUT
+from marlcc.trainer.scenarios import registry
+from marlcc.trainer.scenarios import testbed as testbed_scenario
+from marlcc.trainer.sim import controllers
+from marlcc.trainer.sim.comms import CommConfig
+from marlcc.trainer.sim.core import RouteMap, advance, torch_params
+from marlcc.trainer.sim.env import FleetEnv, SimConfig
+
+SCENARIO_DIR = Path(__file__).resolve().parents[1] / "trainer" / "scenarios"
+SCENARIO_FILES = sorted(p.stem for p in SCENARIO_DIR.glob("*.py") if p.stem not in {"__init__", "base", "registry"})
+
+
+def test_batched_step_equals_shared_model_alone(rng):
+    scenario = testbed_scenario.Testbed()
+    routes = RouteMap(scenario, torch.device("cpu"))
+    shape = (3, 5)
+    params = randomize(TOY_CAR, rng, shape, Randomization())
+    z = np.stack([rng.uniform(0, 16, shape), rng.uniform(-0.1, 0.1, shape), rng.uniform(-0.2, 0.2, shape),
+                  rng.uniform(0.2, 1.2, shape), rng.uniform(-0.5, 0.5, shape)], axis=-1)
+    u = np.stack([rng.uniform(0, 1.5, shape), rng.uniform(-0.8, 0.8, shape)], axis=-1)
+    out = advance(torch.as_tensor(z, dtype=torch.float32), torch.zeros(shape, dtype=torch.long),
+                  torch.as_tensor(u, dtype=torch.float32), torch_params(params, torch.device("cpu")), routes, 0.05, 2)
+    arrays = scenario.routes[0].arrays
+    for e in range(shape[0]):
+        for i in range(shape[1]):
+            p = params.replace(**{f: float(getattr(params, f)[e, i]) for f in params.__dataclass_fields__})
+            alone = z[e, i]
+            for _ in range(2):
+                alone = estimation.fx(alone, 0.025, u[e, i], p, arrays)
+            np.testing.assert_allclose(out[e, i].numpy(), alone, atol=2e-5)
+
+
+def _env(**kw):
+    return FleetEnv("testbed", SimConfig(num_envs=4, seed=7, **kw))
+
+
+def test_coalition_full_equals_real_step_and_empty_equals_default():
+    env = _env()
+    for _ in range(5):
+        env.step(env.default_actions())
+    gen = torch.Generator().manual_seed(0)
+    actions = (torch.rand(4, 5, 2, generator=gen) * 2 - 1) * env.action_scale
+    coalitions = torch.zeros(4, 3, 5, dtype=torch.bool)
+    coalitions[:, 0] = True  # full
+    coalitions[:, 2, :2] = True  # partial
+    before = env.state.z.clone()
+    values = env.coalition_values(actions, coalitions)
+    assert values.shape == (4, 3)
+    assert torch.equal(env.state.z, before)  # no state change
+    twin = copy.deepcopy(env)
+    real = env.step(actions).team_reward
+    default = twin.step(twin.default_actions()).team_reward
+    torch.testing.assert_close(values[:, 0], real, atol=1e-5, rtol=0)
+    torch.testing.assert_close(values[:, 1], default, atol=1e-5, rtol=0)
+    assert not torch.allclose(values[:, 0], values[:, 1])  # the actions matter
+
+
+def test_api_shapes_and_auto_reset():
+    env = _env()
+    out = env.reset(seed=1)
+    assert out.obs.shape == (4, 5, LAYOUT.size) and out.state.shape == (4, env.state_dim)
+    assert env.learning_mask.shape == (4, 5) and env.learning_mask.float().mean() == pytest.approx(0.6)
+    saw_done = False
+    for _ in range(30):
+        res = env.step(torch.ones(4, 5, 2) * env.action_scale)  # full throttle: crashes soon
+        assert torch.isfinite(res.obs).all() and torch.isfinite(res.reward).all()
+        if res.done.any():
+            saw_done = True
+            assert (env.state.t[res.done] == 0).all()
+            assert (res.info["final_length"][res.done] > 0).all()
+    assert saw_done
+
+
+def test_bad_config_is_rejected():
+    with pytest.raises(ValueError, match="loss"):
+        FleetEnv("testbed", SimConfig(num_envs=1, comm=CommConfig(loss=0.5)))
+    with pytest.raises(ValueError, match="unknown scenario"):
+        FleetEnv("nope")
+    with pytest.raises(TypeError, match="bogus"):
+        FleetEnv("testbed", bogus=1)
+
+
+def test_registry_lists_every_scenario_file():
+    assert set(SCENARIO_FILES) == set(registry.SCENARIOS)
+
+
+@pytest.mark.parametrize("name", SCENARIO_FILES)
+def test_every_scenario_runs_with_cacc(name):
+    env = FleetEnv(name, SimConfig(num_envs=2, seed=3))
+    doc = registry.SCENARIOS[name].__module__
+    table = __import__(doc, fromlist=["x"]).__doc__
+    for row in ("agents", "observation", "action", "reward", "termination"):
+        assert f"| {row}" in table
+    for _ in range(40):
+        res = env.step(controllers.cacc_actions(env._observe(), env.ctrl))
+        assert torch.isfinite(res.obs).all() and torch.isfinite(res.state).all()
+    assert (res.info["mean_speed"] > 0.2 * env.scenario.target_speed_mps).all()

@@ -154,3 +154,35 @@ def test_recorder_flushes_so_a_crash_loses_at_most_the_flush_period(tmp_path):
     assert ticks == list(range(len(ticks))) and len(ticks) >= 40 - 10  # at most 0.5 s (10 ticks) lost
     rec.close()
     assert [r["tick"] for t, r in read_log(path) if t == "/tick"] == list(range(40))
+
+
+@pytest.mark.parametrize("poisoned", [False, True])
+def test_policy_drives_through_feedback_linearization_and_cacc_takes_over_from_a_nan_policy(tmp_path, rng, poisoned):
+    from test_vehicle_policy import write_model
+
+    from marlcc.shared.observation import LAYOUT
+
+    weights = rng.normal(0, 0.05, (LAYOUT.size, 2))
+    if poisoned:
+        weights[0, 0] = np.nan
+    model = write_model(tmp_path / "p.onnx", weights, np.array([0.3, 0.0]))
+    world = LoopbackWorld([0.5], seed=6).start()
+    car = world.cars[0]
+    cfg = world.config(car, zenoh={"listen": ["tcp/127.0.0.1:27511"]}, policy={"controller": "policy", "path": model},
+                       record={"enabled": False})
+    rt = Runtime(cfg).open()
+    try:
+        for _ in range(40):
+            cmd = rt.tick(rt.rate.wait())
+            assert np.isfinite(cmd.speed_mps) and np.isfinite(cmd.steering_rad)
+        sample = rt.devices.sample(rt.rate.now(), rt.health, 1.0)
+        obs, _, controller = rt.brain.decide_virtual([], sample)
+        assert obs.shape == (LAYOUT.size,) and obs.dtype == np.float32
+    finally:
+        rt.close()
+        world.close()
+    if poisoned:
+        assert controller == "cacc-fallback" and rt.brain.fallbacks >= 40
+    else:
+        assert controller == "policy" and rt.brain.fallbacks == 0
+        assert max(s for _, s, _ in car.commands) > 0.2  # the policy's +0.3 * 2 m/s^2 along-track pushes it on

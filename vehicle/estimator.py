@@ -31,6 +31,8 @@ STATE_DIM = 5
 CHI2_999 = (10.828, 13.816, 16.266, 18.467, 20.515, 22.458, 24.322, 26.124)
 """99.9 % quantiles of the chi-square distribution with 1..8 degrees of freedom (the NIS gates)."""
 EIGEN_FLOOR = 1e-9
+WALLS_REUSE_M = 0.15
+WALLS_REUSE_RAD = 0.05
 
 
 @dataclass(frozen=True)
@@ -110,6 +112,10 @@ class BeliefEstimator:
         self.mounts = {m.name: m for m in mounts}
         self.rays_per_beam = rays_per_beam
         self.counters = EstimatorCounters()
+        self._walls_cache: tuple[np.ndarray, tuple] | None = None
+        self._fresh_sigmas: np.ndarray | None = None
+        self.expected_wall_range: dict[str, float] = {}
+        """Mount -> range the walls alone give at the belief of the latest range update (the guard's reference)."""
         points = MerweScaledSigmaPoints(STATE_DIM, alpha=0.5, beta=2.0, kappa=3.0 - STATE_DIM)
         self.ukf = _BatchedUKF(
             dim_x=STATE_DIM, dim_z=1, dt=0.05, hx=None, fx=self._fx, points=points,
@@ -150,6 +156,7 @@ class BeliefEstimator:
     def reset(self, z0: np.ndarray, P0: np.ndarray) -> None:
         self.ukf.x = self.add_x(np.asarray(z0, dtype=np.float64), 0.0)
         self.ukf.P, _ = _nearest_pd(np.asarray(P0, dtype=np.float64))
+        self._fresh_sigmas = None
 
     @property
     def mean(self) -> np.ndarray:
@@ -181,6 +188,7 @@ class BeliefEstimator:
         self.ukf.Q = self.noise.process_cov(dt)
         self.ukf.predict(dt=dt, UT=self._unscented, u=np.asarray(u, dtype=np.float64))
         self._repair()
+        self._fresh_sigmas = self.ukf.sigmas_f  # filterpy drew them from the predicted x, P
         self.counters.predicts += 1
 
     def _update(self, z: np.ndarray, sigmas_h: np.ndarray, sigmas: np.ndarray, R_diag: np.ndarray,
@@ -207,10 +215,13 @@ class BeliefEstimator:
         self.ukf.x = self.add_x(self.ukf.x, K @ y_k)
         self.ukf.P = self.ukf.P - K @ S_k @ K.T
         self._repair()
+        self._fresh_sigmas = None
         return GateResult(len(idx), len(z) - len(idx), nis)
 
     def _sigma_points(self) -> np.ndarray:
-        return self.ukf.points_fn.sigma_points(self.ukf.x, self.ukf.P)
+        """Sigma points of the current x, P (those of the prediction if no update came since)."""
+        sigmas, self._fresh_sigmas = self._fresh_sigmas, None
+        return sigmas if sigmas is not None else self.ukf.points_fn.sigma_points(self.ukf.x, self.ukf.P)
 
     def update_imu(self, accel_xy_mps2: np.ndarray, yaw_rate_radps: float, u: np.ndarray) -> GateResult:
         """IMU: body acceleration (x, y; gravity removed) and yaw rate, against `hx_imu` under command u."""
@@ -224,26 +235,35 @@ class BeliefEstimator:
         self.counters.imu_rejected += int(result.used == 0)
         return result
 
-    def walls_seen(self, z: np.ndarray, mounts: tuple[sensors.Mount, ...], margin_m: float = 0.5):
-        """The wall segments near where the beams from pose z hit (the ray cast's cost is linear in them).
+    def walls_seen(self, z: np.ndarray, margin_m: float = 0.5):
+        """The wall segments near where the beams of every mount from pose z hit (the ray cast's cost is
+        linear in them).
 
         Sigma points lie within about one std of the mean, so their rays hit these segments or their
-        neighbours; `margin_m` keeps the neighbours.
+        neighbours; `margin_m` keeps the neighbours. The set is reused while the pose stays within
+        WALLS_REUSE_M / WALLS_REUSE_RAD of the pose it was found at (hit points move less than the margin).
         """
+        if self._walls_cache is not None:
+            z_at, walls = self._walls_cache
+            d = self.residual_x(z, z_at)
+            if abs(d[0]) < WALLS_REUSE_M and abs(d[1]) < WALLS_REUSE_M and abs(d[2]) < WALLS_REUSE_RAD:
+                return walls
         x, y, heading = estimation.world_pose(z, self.arrays)
-        ox, oy, ang = sensors.beam_origins(x, y, heading, mounts)
+        ox, oy, ang = sensors.beam_origins(x, y, heading, tuple(self.mounts.values()))
         dist = sensors.cast_ranges(ox, oy, ang, self.walls, self.rays_per_beam)
         hit = dist < sensors.ULTRASONIC_MAX_M
         hx, hy = (ox + dist * np.cos(ang))[hit], (oy + dist * np.sin(ang))[hit]
         x1, y1, x2, y2 = self.walls
         mx, my = 0.5 * (x1 + x2), 0.5 * (y1 + y2)
         near = np.any(np.hypot(mx[:, None] - hx, my[:, None] - hy) < margin_m, axis=1) if hx.size else mx < -np.inf
-        return x1[near], y1[near], x2[near], y2[near]
+        walls = (x1[near], y1[near], x2[near], y2[near])
+        self._walls_cache = (np.array(z, dtype=np.float64), walls)
+        return walls
 
     def expected_ranges(self, z: np.ndarray, names: list[str]) -> np.ndarray:
         """hx_ranges of sigma points z [N, 5] (the central one first) against the walls its beams see."""
         mounts = tuple(self.mounts[n] for n in names)
-        walls = self.walls_seen(z[0], mounts)
+        walls = self.walls_seen(z[0])
         if walls[0].size == 0:
             return np.full((len(z), len(mounts)), sensors.ULTRASONIC_MAX_M)
         return estimation.hx_ranges(z, self.arrays, walls, mounts, self.rays_per_beam)
@@ -256,6 +276,7 @@ class BeliefEstimator:
             return GateResult(0, 0, float("nan"))
         sigmas = self._sigma_points()
         sigmas_h = self.expected_ranges(sigmas, names)
+        self.expected_wall_range = dict(zip(names, sigmas_h[0].tolist(), strict=True))
         R = np.full(len(names), self.noise.range_std_m**2)
         if ahead is not None and "front" in names:
             i = names.index("front")

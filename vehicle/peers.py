@@ -227,8 +227,9 @@ class PeerLink:
     def publish_belief(self, payload: bytes) -> None:
         self._belief_pub.put(payload)
 
-    def publish_status(self, status: dict[str, Any]) -> None:
-        self._status_pub.put(json.dumps(status, separators=(",", ":")).encode())
+    def publish_status(self, payload: bytes) -> None:
+        """The runtime's JSON status (shared.topics.STATUS)."""
+        self._status_pub.put(payload)
 
     def close(self) -> None:
         for entity in (self._sub, self._belief_pub, self._status_pub):

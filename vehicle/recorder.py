@@ -24,22 +24,15 @@ TOPICS = ("/config", "/tick", "/event")
 _SCHEMA = json.dumps({"type": "object"}).encode()
 
 
-def jsonable(value: Any) -> Any:
-    if isinstance(value, np.ndarray):
+def _encode_default(value: Any) -> Any:
+    if isinstance(value, np.ndarray | np.generic):
         return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, dict):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [jsonable(v) for v in value]
-    if isinstance(value, float) and not np.isfinite(value):
-        return None if np.isnan(value) else ("inf" if value > 0 else "-inf")
-    return value
+    raise TypeError(f"cannot log {type(value).__name__}")
 
 
-def dumps(record: dict[str, Any]) -> bytes:
-    return json.dumps(jsonable(record), separators=(",", ":")).encode()
+def dumps(record: Any) -> bytes:
+    """Compact JSON; numpy arrays as lists; non-finite floats as Infinity/NaN (Python's json reads them)."""
+    return json.dumps(record, separators=(",", ":"), default=_encode_default).encode()
 
 
 class Recorder:

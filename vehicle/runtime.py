@@ -27,7 +27,7 @@ from marlcc.vehicle.health import InputHealth
 from marlcc.vehicle.peers import LinkEmulator, PeerLink, PeerTable
 from marlcc.vehicle.policy import OnnxPolicy
 from marlcc.vehicle.ratekeeper import RateKeeper, Tick
-from marlcc.vehicle.recorder import Recorder, jsonable
+from marlcc.vehicle.recorder import Recorder, dumps
 from marlcc.vehicle.safety import GuardedCommand, neutral_command
 
 log = logging.getLogger("marlcc.vehicle")
@@ -40,19 +40,25 @@ def calibration(c: Any) -> maestro.Calibration:
 
 @dataclass
 class Stopwatch:
-    """Per-stage compute time of the current tick (perf_counter: profiling only, not control)."""
+    """Per-stage wall time of the current tick, and the tick's CPU time (profiling only, not control)."""
 
     laps: dict[str, float] = field(default_factory=dict)
     _t: float = 0.0
+    _cpu0: float = 0.0
 
     def start(self) -> None:
         self.laps = {}
         self._t = time.perf_counter()
+        self._cpu0 = time.thread_time()
 
     def lap(self, stage: str) -> None:
         t = time.perf_counter()
         self.laps[stage] = self.laps.get(stage, 0.0) + (t - self._t)
         self._t = t
+
+    def cpu_s(self) -> float:
+        """CPU time of this thread since `start` (excludes time the OS gave to other processes)."""
+        return time.thread_time() - self._cpu0
 
 
 class Devices:
@@ -128,8 +134,8 @@ class Runtime:
         self.last_command: GuardedCommand = neutral_command()
         self.first_command_s: float | None = None
         self.watch = Stopwatch()
-        self.stage_history: list[dict[str, float]] = []
-        self.keep_stage_history = False
+        self.last_stages: dict[str, float] = {}
+        """Compute time per stage (s) of the previous tick."""
         self._next_status_s = -math.inf
         self._last_state = "ok"
 
@@ -167,6 +173,7 @@ class Runtime:
 
     # ------------------------------------------------------------------ the tick
     def tick(self, t: Tick) -> GuardedCommand:
+        """One control period. Each stage's compute time lands in `last_stages` and in the log."""
         w = self.watch
         w.start()
         sample = self.devices.sample(t.now_s, self.health, self.cfg.safety.ranges_stale_s)
@@ -182,8 +189,7 @@ class Runtime:
         w.lap("actuate")
         self.record(t, sample, peers, decision, command)
         w.lap("record")
-        if self.keep_stage_history:
-            self.stage_history.append(dict(w.laps))
+        self.last_stages = dict(w.laps)
         return command
 
     def exchange(self, t: Tick) -> list[belief_codec.Belief]:
@@ -228,12 +234,15 @@ class Runtime:
         est = self.brain.estimator
         self.recorder.write("/tick", t.wall_s, {
             "tick": t.index, "now_s": t.now_s, "wall_s": t.wall_s, "dt_s": t.dt_s, "lag_s": t.lag_s,
+            "missed_deadlines": self.rate.missed_deadlines,
             "sample": sample.to_dict(),
             "peers": [belief_to_dict(m) for m in peers],
             "belief": {"mean": est.mean, "cov": est.cov, "valid": self.brain.valid()},
             "observation": decision.observation, "virtual": decision.virtual, "fl_command": decision.command,
             "controller": decision.controller,
             "command": {"speed_mps": command.speed_mps, "steering_rad": command.steering_rad, "state": command.state},
+            "stages_s": {**self.watch.laps, "record": self.last_stages.get("record", 0.0)},
+            "cpu_s": self.watch.cpu_s() + self.last_stages.get("record", 0.0),
         })
         self.recorder.maybe_flush(t.now_s)
 
@@ -260,7 +269,7 @@ class Runtime:
         if t.now_s < self._next_status_s:
             return
         self._next_status_s = t.now_s + self.cfg.loop.status_period_s
-        self.link.publish_status(jsonable(self.status(t)))
+        self.link.publish_status(dumps(self.status(t)))
 
 
 def belief_to_dict(m: belief_codec.Belief) -> dict[str, Any]:

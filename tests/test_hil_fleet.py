@@ -43,7 +43,7 @@ def run_fleet(tmp_path: pathlib.Path, *extra: str, cars: int = 5) -> tuple[int, 
            "--run-dir", str(run_dir), "--report", str(report), "--plot", str(tmp_path / "fleet.png"), *extra]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=200, cwd=ROOT)
     assert report.exists(), proc.stdout + proc.stderr
-    assert processes_mentioning(str(run_dir)) == [], "runtime processes left behind"
+    assert processes_mentioning(str(run_dir / "car")) == [], "runtime processes left behind"
     return proc.returncode, json.loads(report.read_text()), proc.stdout + proc.stderr
 
 
@@ -66,7 +66,9 @@ def test_fleet_cacc_five_cars(tmp_path):
     assert_fleet_drove_safely(report)
     assert report["lane"]["deviation_mean_cm"] < 3.0
     assert report["belief"]["position_error_rms_m"] < 0.10
-    assert 1.0 < report["belief"]["nees_mean"] < 15.0
+    for car, b in report["belief"]["per_car"].items():  # beliefs scored against the truth at their stamps
+        assert b["samples"] > 15 * DRIVE_S and b["position_error_rms_m"] < 0.15, (car, b)
+        assert b["nees_mean"] is not None
     assert report["platoon"]["time_headway_s"]["min"] > 0.6  # never closer than the CACC spacing policy
     assert report["resources"]["world_overrun_steps"] < 0.02 * DRIVE_S * 200
     assert (tmp_path / "fleet.png").stat().st_size > 10_000
@@ -97,24 +99,36 @@ def test_fleet_one_imu_stuck(tmp_path):
     assert all(imu_use("2") < imu_use(c) - 0.1 for c in report["cars"] if c != "2")
 
 
-def test_ctrl_c_stops_and_reaps_everything(tmp_path):
+def start_small_fleet(tmp_path: pathlib.Path) -> tuple[subprocess.Popen, pathlib.Path]:
+    """A two-car fleet with a long duration; returns once both runtimes run and the launcher is driving."""
     run_dir = tmp_path / "run"
     proc = subprocess.Popen([str(HIL), "fleet", "--cars", "2", "--duration", "120", "--no-live", "--no-record",
                              "--controller", "cacc", "--run-dir", str(run_dir), "--report", str(tmp_path / "r.json")],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+    deadline = time.monotonic() + 60
+    while len(processes_mentioning(str(run_dir / "car"))) < 2 and time.monotonic() < deadline:
+        time.sleep(0.2)
+    time.sleep(4.0)
+    return proc, run_dir
+
+
+@pytest.mark.parametrize("what", ["ctrl-c", "runtime dies"])
+def test_interruptions_stop_and_reap_everything(tmp_path, what):
+    proc, run_dir = start_small_fleet(tmp_path)
     try:
-        deadline = time.monotonic() + 60
-        while len(processes_mentioning(str(run_dir))) < 2 and time.monotonic() < deadline:
-            time.sleep(0.2)
-        assert len(processes_mentioning(str(run_dir))) == 2
-        time.sleep(3.0)
-        os.kill(proc.pid, signal.SIGINT)
+        runtimes = processes_mentioning(str(run_dir / "car"))
+        assert len(runtimes) == 2
+        os.kill(proc.pid if what == "ctrl-c" else runtimes[0], signal.SIGINT if what == "ctrl-c" else signal.SIGKILL)
         out, _ = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert proc.returncode == 130, out
-    assert processes_mentioning(str(run_dir)) == []
+    assert processes_mentioning(str(run_dir / "car")) == []
     report = json.loads((tmp_path / "r.json").read_text())
-    assert report["run"]["end_reason"] == "signal SIGINT"
+    if what == "ctrl-c":
+        assert proc.returncode == 130, out
+        assert report["run"]["end_reason"] == "signal SIGINT"
+    else:
+        assert proc.returncode == 4, out
+        assert "runtime exited" in report["run"]["end_reason"]

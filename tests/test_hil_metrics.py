@@ -62,3 +62,16 @@ def test_belief_error_wraps_and_nees_is_chi_square():
     assert nees.mean() == pytest.approx(M.NEES_DOF, rel=0.05)
     assert np.mean(nees <= M.NEES_CHI2_95) == pytest.approx(0.95, abs=0.015)
     assert math.isnan(M.nees(np.ones((1, 5)), np.zeros((1, 5, 5)))[0])
+
+
+def test_live_view_renders_one_row_per_car_with_missing_values():
+    from marlcc.vehicle.hil_sim.liveview import CarView, render
+
+    rows = [CarView(0, 0.81, 2.5, 1.2, 3.4, 4, 0.3, "ok", False),
+            CarView(1, 0.0, 0.1, -19.0, None, None, None, None, True)]
+    text = render(rows, 12.3, 60, 1).splitlines()
+    assert "t =  12.3 / 60 s" in text[0] and "collisions 1" in text[0]
+    assert len(text) == 4
+    assert text[2].split()[:4] == ["0", "0.81", "2.50", "+1.2"] and text[2].endswith("ok")
+    assert text[3].endswith("CONTACT") and text[3].count(" - ") >= 2
+    assert "starting up" in render(rows, -1.0, 60, 0)

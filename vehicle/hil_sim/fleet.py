@@ -50,6 +50,9 @@ from marlcc.vehicle.hil_sim.world import World, WorldConfig
 DEFAULT_POLICY = "models/testbed.onnx"
 EXIT_OK, EXIT_COLLISION, EXIT_NOT_ANSWERING, EXIT_STARTUP, EXIT_INTERRUPTED = 0, 3, 4, 5, 130
 _PR_SET_PDEATHSIG = 1
+MAX_CATCH_UP_STEPS = 50
+"""A launcher starved for up to this many world periods catches up (world time keeps up with the runtimes'
+wall clocks); beyond it the backlog is dropped and counted as overrun steps."""
 
 
 @dataclass(frozen=True)
@@ -418,7 +421,7 @@ class Fleet:
                 now_mono = time.monotonic()
                 elapsed = now_mono - start_mono
                 due = int(elapsed / dt) - steps_done
-                if due > 4:  # far behind: drop the backlog rather than run the world fast
+                if due > MAX_CATCH_UP_STEPS:  # starved for long: drop the backlog rather than run the world fast
                     overrun_steps += due - 1
                     steps_done += due - 1
                     due = 1

@@ -52,24 +52,26 @@ def world_main(starts: list[float], to_parent, stop) -> None:
 
 
 def tiny_policy(path: Path) -> str:
-    """A random linear-tanh actor with the export metadata (onnx helper API; no torch)."""
+    """A hand-made linear-tanh actor (onnx helper API; no torch) with the export metadata: cruise control and
+    lane keeping written as weights on the observation, so the benchmark cars drive the way real ones would."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
     from marlcc.shared import policy_meta
     from marlcc.shared.observation import LAYOUT
 
-    rng = np.random.default_rng(0)
+    W = np.zeros((LAYOUT.size, 2), np.float32)
+    W[LAYOUT.index("target_speed"), 0], W[LAYOUT.index("own_speed"), 0] = 1.0, -1.0  # s'' ~ v_target - v
+    W[LAYOUT.index("own_lateral_offset"), 1] = -0.8  # d'' ~ -8 d (offset scaled by 0.3, action by 3)
+    W[LAYOUT.index("own_heading_error"), 1] = -0.67  # d'' ~ -5 d', d' ~ v e_psi
     graph = helper.make_graph(
-        [helper.make_node("MatMul", ["obs", "W"], ["h"]), helper.make_node("Add", ["h", "b"], ["pre"]),
-         helper.make_node("Tanh", ["pre"], ["action"])], "bench_actor",
+        [helper.make_node("MatMul", ["obs", "W"], ["h"]), helper.make_node("Tanh", ["h"], ["action"])], "bench_actor",
         [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["batch", LAYOUT.size])],
         [helper.make_tensor_value_info("action", TensorProto.FLOAT, ["batch", 2])],
-        initializer=[numpy_helper.from_array(rng.normal(0, 0.05, (LAYOUT.size, 2)).astype(np.float32), "W"),
-                     numpy_helper.from_array(np.array([0.2, 0.0], np.float32), "b")])
+        initializer=[numpy_helper.from_array(W, "W")])
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     meta = {policy_meta.LAYOUT_VERSION: LAYOUT.version, policy_meta.LAYOUT_HASH: LAYOUT.hash,
-            policy_meta.SCENARIO: "bench", policy_meta.ALGORITHM: "random", policy_meta.ACTION_SCALE: "[1.0, 1.0]",
+            policy_meta.SCENARIO: "bench", policy_meta.ALGORITHM: "hand-made", policy_meta.ACTION_SCALE: "[1.0, 3.0]",
             policy_meta.SOURCE_COMMIT: "bench"}
     for k, v in meta.items():
         model.metadata_props.add(key=k, value=v)

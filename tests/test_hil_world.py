@@ -137,3 +137,37 @@ def test_imu_reads_the_turn():
     kappa = w.command[0, 1]
     assert r.gyro_radps[2] == pytest.approx(kappa * w.x[0, 3], rel=0.05)
     assert r.accel_mps2[1] == pytest.approx(w.x[0, 3] * w.x[0, 4], rel=0.1)
+
+
+def test_ranges_match_the_estimators_measurement_model_around_the_lap():
+    """With no other car around, the emulated ranges are shared.estimation.hx_ranges of the true state."""
+    from marlcc.shared import estimation
+
+    w = quiet_world(cars=1)
+    walls = estimation.wall_segments(TRACK.walls)
+    worst = 0.0
+    for s in np.arange(0.0, TRACK.length_m, 0.05):
+        for d, e in ((0.0, 0.0), (0.08, 0.15), (-0.06, -0.2)):
+            x, y, h = TRACK.to_world(np.array([s]), np.array([d]))
+            w.x[0] = [x[0], y[0], h[0] + e, 0.0, 0.0]
+            z = np.array([[s, d, e, 0.0, 0.0]])
+            expect = estimation.hx_ranges(z, TRACK.arrays, walls, rays_per_beam=3)[0]
+            worst = max(worst, float(np.max(np.abs(w.ranges(0) - expect))))
+    assert worst < 1e-6
+
+
+def test_imu_matches_the_estimators_measurement_model():
+    """Noise- and bias-free, the emulated IMU is shared.estimation.hx_imu of the true state and command."""
+    from marlcc.shared import estimation
+
+    w = quiet_world(cars=1)
+    w.x[0, 3:] = [0.7, 0.3]
+    w.set_command(0, 1.1, -0.2)
+    w.step(0.005)
+    s, d, e = TRACK.to_track(w.x[:, 0], w.x[:, 1], w.x[:, 2])
+    z = np.array([s[0], d[0], e[0], w.x[0, 3], w.x[0, 4]])
+    one = model.VehicleParams(**{f: float(getattr(w.params, f)[0]) for f in w.params.__dataclass_fields__})
+    expect = estimation.hx_imu(z, w.applied[0], one)
+    r = w.imu(0)
+    assert r.accel_mps2[:2] == pytest.approx(expect[:2], abs=1e-9)
+    assert r.gyro_radps[2] == pytest.approx(expect[2], abs=1e-9)

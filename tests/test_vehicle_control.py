@@ -5,18 +5,19 @@ import math
 import numpy as np
 import pytest
 
+from marlcc.shared import features as shared_features
 from marlcc.shared.linearization import output_acceleration
 from marlcc.shared.model import TOY_CAR
 from marlcc.shared.track import testbed as make_testbed
 from marlcc.vehicle import control
 from marlcc.vehicle.config import CaccSection, SafetySection
-from marlcc.vehicle.features import Ahead, Conflict, find_ahead, next_conflict
+from marlcc.vehicle.features import NOTHING_AHEAD, Ahead, Conflict, find_ahead, next_conflict
 from marlcc.vehicle.peers import FusedNeighbour
 from marlcc.vehicle.safety import GuardInputs, SafetyGuard, collision_gap
 
 P = TOY_CAR
 C = CaccSection()
-FREE = Conflict(10.0, 10.0, 0.0, None)
+FREE = Conflict(10.0, False, 10.0, 0.0, None)
 
 
 def neighbour(car_id, s, v=0.8) -> FusedNeighbour:
@@ -34,41 +35,55 @@ def test_feedback_linearization_reproduces_the_virtual_control(nu):
 
 def test_cacc_cruises_to_target_and_keeps_the_time_gap():
     z = np.array([0.0, 0.0, 0.0, 0.5, 0.0])
-    assert control.cacc_virtual(z, None, FREE, 0.8, 1, P, C)[0] == pytest.approx(C.cruise_gain * 0.3)
-    desired = C.standstill_m + C.headway_s * 0.8
-    at_gap = Ahead(2, desired, 0.0, 0.8, 0.0, 5.0, 1e-3)
+    assert control.cacc_virtual(z, NOTHING_AHEAD, FREE, 0.8, P, C)[0] == pytest.approx(C.cruise_gain * 0.3)
     z = np.array([0.0, 0.0, 0.0, 0.8, 0.0])
-    assert control.cacc_virtual(z, at_gap, FREE, 0.8, 1, P, C)[0] == pytest.approx(0.0)
-    too_close = Ahead(2, desired - 0.2, 0.1, 0.7, -0.5, 5.0, 1e-3)
-    a = control.cacc_virtual(z, too_close, FREE, 0.8, 1, P, C)[0]
-    assert a == pytest.approx(-C.gap_gain * 0.2 - C.speed_gain * 0.1 - C.feedforward * 0.5)
+    desired = C.standstill_m + C.headway_s * 0.8
+    at_gap = Ahead(True, desired, 0.0, 2, 5.0, 1e-3, 0.8, 0.0)
+    assert control.cacc_virtual(z, at_gap, FREE, 0.8, P, C)[0] == pytest.approx(0.0)
+    too_close = Ahead(True, desired - 0.2, 0.1, 2, 5.0, 1e-3, 0.7, -0.5)
+    a = control.cacc_virtual(z, too_close, FREE, 0.8, P, C)[0]
+    assert a == pytest.approx(-C.gap_gain * 0.2 - C.speed_gain * 0.1 + C.feedforward * -0.5)
+    # The law is the trainer's: shared.features.cacc_accel with the same gains.
+    assert a == pytest.approx(float(shared_features.cacc_accel(desired - 0.2, 0.8, 0.1, C.standstill_m, C.headway_s,
+                                                               C.gap_gain, C.speed_gain)))
 
 
 def test_lane_keeping_pushes_back_to_the_centre():
-    left = control.cacc_virtual(np.array([0.0, 0.1, 0.0, 0.8, 0.0]), None, FREE, 0.8, 1, P, C)
-    right = control.cacc_virtual(np.array([0.0, -0.1, 0.0, 0.8, 0.0]), None, FREE, 0.8, 1, P, C)
+    left = control.cacc_virtual(np.array([0.0, 0.1, 0.0, 0.8, 0.0]), NOTHING_AHEAD, FREE, 0.8, P, C)
+    right = control.cacc_virtual(np.array([0.0, -0.1, 0.0, 0.8, 0.0]), NOTHING_AHEAD, FREE, 0.8, P, C)
     assert left[1] < 0 < right[1]
+    assert left[1] == pytest.approx(-C.lane_keeping_freq_radps**2 * 0.1)
 
 
 def test_first_come_first_served_at_the_crossing():
     track = make_testbed()
     s_a, s_b = track.conflict_points[0]
-    me = np.array([s_a - 0.8, 0.0, 0.0, 0.8, 0.0])
+    me = np.array([s_a - 1.2, 0.0, 0.0, 0.8, 0.0])
     nearer = [neighbour(2, s_b - 0.4)]  # reaches its pass of the crossing first
-    conflict = next_conflict(me, nearer, track)
-    assert conflict.distance_m == pytest.approx(0.8, abs=1e-6) and conflict.other_id == 2
-    assert control.must_yield(conflict, 1, C)
-    assert control.cacc_virtual(me, None, conflict, 0.8, 1, P, C)[0] < -0.5
-    later = next_conflict(me, [neighbour(2, s_b - 1.5)], track)
-    assert not control.must_yield(later, 1, C)
+    conflict = next_conflict(float(me[0]), nearer, track, C.zone_m)
+    assert conflict.distance_m == pytest.approx(1.2, abs=1e-6) and conflict.other_id == 2
+    assert conflict.other_distance_m == pytest.approx(0.4, abs=1e-6)
+    gap, closing, present = control.leader_terms(0.8, NOTHING_AHEAD, conflict, C)
+    assert present and gap == pytest.approx(1.2 - C.stop_margin_m) and closing == 0.8
+    assert control.cacc_virtual(me, NOTHING_AHEAD, conflict, 0.8, P, C)[0] < -0.5
+    later = next_conflict(float(me[0]), [neighbour(2, s_b - 3.0)], track, C.zone_m)
+    assert control.leader_terms(0.8, NOTHING_AHEAD, later, C) == (NOTHING_AHEAD.gap_m, 0.0, False)
 
 
-def test_find_ahead_wraps_the_lap():
+def test_find_ahead_wraps_the_lap_and_fuses_an_agreeing_front_range():
     track = make_testbed()
     own = np.array([track.length_m - 0.3, 0.0, 0.0, 0.8, 0.0])
-    ahead = find_ahead(own, [neighbour(2, 0.6, v=0.5), neighbour(3, 5.0)], track, P)
+    others = [neighbour(2, 0.6, v=0.5), neighbour(3, 5.0)]
+    ahead = find_ahead(own, 1e-3, others, track, P)
     assert ahead.car_id == 2 and ahead.gap_m == pytest.approx(0.9 - P.length_m)
     assert ahead.closing_speed_mps == pytest.approx(0.3)
+    # A front range that sees it (shorter than the wall) and agrees: inverse-variance fusion, nearer the range.
+    fused = find_ahead(own, 1e-3, others, track, P, front_range_m=0.45, wall_front_m=2.0)
+    assert 0.45 < fused.gap_m < 0.5 and fused.gap_m - 0.45 < 0.5 - fused.gap_m
+    # No connected car: what the range sees is the car ahead, closing at the range rate.
+    alone = find_ahead(own, 1e-3, [], track, P, front_range_m=0.7, wall_front_m=2.0, range_closing_mps=0.2)
+    assert alone.present and alone.car_id is None and (alone.gap_m, alone.closing_speed_mps) == (0.7, 0.2)
+    assert not find_ahead(own, 1e-3, [], track, P, front_range_m=1.95, wall_front_m=2.0).present
 
 
 def guard() -> SafetyGuard:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from marlcc.shared import belief, topics
-from marlcc.vehicle.peers import LinkEmulator, PeerLink, PeerTable, fuse_neighbour, intersect_component
+from marlcc.vehicle.peers import LinkEmulator, PeerLink, PeerTable, fuse_neighbour
 
 FLEET = "t"
 NOW = 1000.0
@@ -96,25 +96,10 @@ def test_age_compensation_moves_the_mean_and_inflates_the_covariance():
     assert np.all(np.diag(f.cov) > np.diag(m.cov))
 
 
-def test_fusion_with_an_observation_wraps_the_lap_and_is_never_overconfident():
-    m = message(stamp=NOW, mean=(15.9, 0.0, 0.0, 0.8, 0.0))
-    lap = 16.0
-    f = fuse_neighbour(m, NOW, observed_s=(0.1 + lap, 1e-4), lap_m=lap)  # 0.2 m ahead of the belief, one lap on
-    assert 0.0 < f.mean[0] < 0.1  # between the two, nearer the sharper one, wrapped into [0, lap)
-    assert 1e-4 < f.cov[0, 0] < m.cov[0, 0]  # better than the belief, never better than the sharper estimate
-
-
-def test_covariance_intersection_is_never_overconfident_under_full_correlation():
-    # Fusing an estimate with itself must not shrink its covariance (a Kalman product would halve it).
-    P = np.array([[0.04, 0.01], [0.01, 0.02]])
-    x = np.array([1.0, 2.0])
-    mean, cov = intersect_component(x, P, 0, 1.0, 0.04)
-    np.testing.assert_allclose(cov, P, rtol=1e-12)
-    np.testing.assert_allclose(mean, x)
-    # A better independent estimate moves the component and, through the cross-covariance, the other.
-    mean, cov = intersect_component(x, P, 0, 1.2, 0.001)
-    assert 1.0 < mean[0] < 1.2 and mean[1] > 2.0 and cov[0, 0] < P[0, 0]
-    np.linalg.cholesky(cov)
+def test_age_compensation_wraps_the_lap():
+    m = message(stamp=NOW - 0.25, mean=(15.9, 0.0, 0.0, 0.8, 0.0))
+    f = fuse_neighbour(m, NOW, lap_m=16.0)
+    assert f.mean[0] == pytest.approx(0.1)
 
 
 def test_two_peers_exchange_beliefs_over_loopback_zenoh():

@@ -19,7 +19,7 @@ from marlcc.vehicle.config import CarConfig
 from marlcc.vehicle.estimator import AheadCar, BeliefEstimator
 from marlcc.vehicle.peers import FusedNeighbour, fuse_neighbour
 from marlcc.vehicle.policy import OnnxPolicy
-from marlcc.vehicle.safety import SAME_OBJECT_M, GuardedCommand, GuardInputs, SafetyGuard
+from marlcc.vehicle.safety import GuardedCommand, GuardInputs, SafetyGuard
 
 
 @dataclass
@@ -34,6 +34,8 @@ class Sample:
     """Mount -> newest range that arrived since the previous tick."""
     ranges_fresh: dict[str, float] = field(default_factory=dict)
     """Mount -> latest range not older than safety.ranges_stale_s."""
+    front_closing_mps: float = 0.0
+    """Rate at which the front range shrinks (from its last two readings)."""
     imu_age_s: float = math.inf
     ranges_age_s: float = math.inf
 
@@ -43,7 +45,8 @@ class Sample:
     @classmethod
     def from_dict(cls, d: dict) -> Sample:
         ages = {k: (math.inf if d[k] in (None, "inf") else float(d[k])) for k in ("imu_age_s", "ranges_age_s")}
-        return cls(d["imu_accel_xy"], d["imu_gyro_z"], dict(d["ranges_new"]), dict(d["ranges_fresh"]), **ages)
+        return cls(d["imu_accel_xy"], d["imu_gyro_z"], dict(d["ranges_new"]), dict(d["ranges_fresh"]),
+                   d["front_closing_mps"], **ages)
 
 
 @dataclass(frozen=True)
@@ -74,7 +77,8 @@ class CarBrain:
         self.applied = np.zeros(2)
         """u = [v_cmd, kappa_cmd] applied since the last command (drives the prediction)."""
         self.prev_virtual = np.zeros(2)
-        self.ahead: features.Ahead | None = None
+        self.ahead: features.Ahead = features.NOTHING_AHEAD
+        self.conflict = features.next_conflict(c.start_s_m, [], self.track, cfg.cacc.zone_m)
         self.fallbacks = 0
 
     # ------------------------------------------------------------------ estimate
@@ -89,7 +93,7 @@ class CarBrain:
 
     def _ahead_for_estimator(self, dt: float) -> AheadCar | None:
         a = self.ahead
-        if a is None:
+        if a.car_id is None:
             return None
         return AheadCar(a.car_id, a.s_m + a.speed_mps * dt, a.var_s_m2, a.speed_mps, a.accel_mps2)
 
@@ -106,31 +110,26 @@ class CarBrain:
 
     # ------------------------------------------------------------------ fuse
     def fuse(self, peers: list[belief_codec.Belief], wall_s: float, sample: Sample) -> list[FusedNeighbour]:
-        """Age-compensate the neighbours' beliefs; the car ahead is fused (CI) with the front range that sees it."""
-        valid = [m for m in peers if m.valid]
-        fused = [fuse_neighbour(m, wall_s, lap_m=self.lap_m) for m in valid]
-        own = self.estimator.mean
-        ahead = features.find_ahead(own, fused, self.track, self.params)
-        front = sample.ranges_new.get("front")
-        if ahead is not None and front is not None and abs(front - ahead.gap_m) < SAME_OBJECT_M:
-            observed = (own[0] + self.params.length_m + front,
-                        self.estimator.cov[0, 0] + self.estimator.noise.range_std_m**2)
-            fused = [fuse_neighbour(m, wall_s, observed, self.lap_m) if m.car_id == ahead.car_id else f
-                     for m, f in zip(valid, fused, strict=True)]
-            ahead = features.find_ahead(own, fused, self.track, self.params)
-        self.ahead = ahead
-        return fused
+        """Age-compensate the neighbours' beliefs; find the car ahead (gap fused with the front range) and
+        the next conflict point with its partner."""
+        neighbours = [fuse_neighbour(m, wall_s, self.lap_m) for m in peers if m.valid]
+        est = self.estimator
+        own = est.mean
+        self.ahead = features.find_ahead(own, float(est.cov[0, 0]), neighbours, self.track, self.params,
+                                         sample.ranges_fresh.get("front"), est.expected_wall_range.get("front"),
+                                         sample.front_closing_mps, est.noise.range_std_m)
+        self.conflict = features.next_conflict(float(own[0]), neighbours, self.track, self.cfg.cacc.zone_m)
+        return neighbours
 
     # ------------------------------------------------------------------ decide
     def observation(self, neighbours: list[FusedNeighbour], sample: Sample) -> np.ndarray:
         est = self.estimator
-        return features.build_observation(est.mean, est.cov, sample.ranges_fresh, neighbours, self.track,
-                                          self.params, self.cfg.car.target_speed_mps, self.prev_virtual)
+        return features.encode(features.observation_values(
+            est.mean, est.cov, sample.ranges_fresh, self.ahead, self.conflict, neighbours, self.track, self.params,
+            self.cfg.car.target_speed_mps, self.prev_virtual))
 
-    def classical(self, neighbours: list[FusedNeighbour]) -> np.ndarray:
-        own = self.estimator.mean
-        conflict = features.next_conflict(own, neighbours, self.track)
-        return control.cacc_virtual(own, self.ahead, conflict, self.cfg.car.target_speed_mps, self.cfg.car.id,
+    def classical(self) -> np.ndarray:
+        return control.cacc_virtual(self.estimator.mean, self.ahead, self.conflict, self.cfg.car.target_speed_mps,
                                     self.params, self.cfg.cacc)
 
     def decide_virtual(
@@ -138,12 +137,14 @@ class CarBrain:
     ) -> tuple[np.ndarray | None, np.ndarray, str]:
         """(observation, virtual control, controller name); the classical controller is the fallback."""
         if self.policy is None:
-            return None, self.classical(neighbours), "cacc"
+            return None, self.classical(), "cacc"
         obs = self.observation(neighbours, sample)
         nu = self.policy.virtual_control(obs) if np.all(np.isfinite(obs)) else np.full(2, np.nan)
         if not np.all(np.isfinite(nu)):
             self.fallbacks += 1
-            return obs, self.classical(neighbours), "cacc-fallback"
+            return obs, self.classical(), "cacc-fallback"
+        if self.cfg.policy.lane_keeping_assist:
+            nu = nu + np.array([0.0, control.lane_keeping(self.estimator.mean, self.params, self.cfg.cacc)])
         return obs, nu, "policy"
 
     def linearize(self, obs: np.ndarray | None, nu: np.ndarray, controller: str) -> Decision:
@@ -157,8 +158,8 @@ class CarBrain:
         return GuardInputs(
             speed_mps=float(own[3]), estimator_valid=self.valid(), imu_age_s=sample.imu_age_s,
             ranges_age_s=sample.ranges_age_s,
-            ahead_gap_m=self.ahead.gap_m if self.ahead else None,
-            ahead_closing_mps=self.ahead.closing_speed_mps if self.ahead else 0.0,
+            ahead_gap_m=self.ahead.gap_m if self.ahead.present else None,
+            ahead_closing_mps=self.ahead.closing_speed_mps,
             front_range_m=sample.ranges_fresh.get("front"),
             front_expected_m=front_expected if "front" in sample.ranges_fresh else None,
         )

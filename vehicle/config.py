@@ -40,7 +40,7 @@ class CarSection:
     """Which path of the map the track-frame belief refers to (sent in every belief)."""
     params: str = "toy"
     """Vehicle model parameters: toy | full_size."""
-    target_speed_mps: float = 0.8
+    target_speed_mps: float = 0.9
     """Cruise speed the car heads for."""
     start_s_m: float = 0.0
     """Along-track position the car starts at (the estimator's prior; the car has no absolute position sensor)."""
@@ -127,28 +127,38 @@ class PolicySection:
     """policy (ONNX + feedback linearization) | cacc (classical; also the fallback)."""
     path: str = ""
     """ONNX model file (required when controller = policy); relative paths are relative to the config file."""
+    lane_keeping_assist: bool = True
+    """Add the lane-keeping d'' to the policy's (as the trainer does by default); must match the training."""
 
 
 @dataclass
 class CaccSection:
+    """The classical controller: the trainer's CACC + FCFS baseline (trainer/sim/controllers.py), same defaults."""
+
     headway_s: float = 0.6
-    """Constant time-gap spacing policy: desired gap = standstill_m + headway_s * v."""
+    """Constant time-headway spacing policy: desired gap = standstill_m + headway_s * v."""
     standstill_m: float = 0.3
     """Desired gap at rest."""
-    gap_gain: float = 0.8
-    """Acceleration per metre of spacing error (1/s^2)."""
-    speed_gain: float = 1.2
-    """Acceleration per m/s of closing speed (1/s)."""
+    gap_gain: float = 0.6
+    """kp of shared.features.cacc_accel: acceleration per metre of spacing error (1/s^2)."""
+    speed_gain: float = 1.8
+    """kd of shared.features.cacc_accel: acceleration per m/s of closing speed (1/s)."""
+    feedforward: float = 0.0
+    """kff: weight of the leader's intended acceleration from its message (0 = the trainer's baseline)."""
     cruise_gain: float = 1.0
     """Acceleration per m/s of speed error towards the target speed (1/s)."""
-    feedforward: float = 1.0
-    """Weight of the leader's intended acceleration (cooperative term of CACC)."""
-    lateral_gain: float = 8.0
-    """Lane keeping: lateral acceleration per metre of offset (1/s^2)."""
-    lateral_damping: float = 5.0
-    """Lane keeping: lateral acceleration per m/s of lateral speed (1/s)."""
-    crossing_zone_m: float = 1.2
-    """FCFS crossing: a car within this distance of a conflict point holds it; others stop before it."""
+    fcfs: bool = True
+    """First-come-first-served crossing on (a car that must yield stops before the conflict point)."""
+    clearance_s: float = 1.0
+    """FCFS: two arrivals closer than this are resolved in favour of the nearer car."""
+    stop_margin_m: float = 0.5
+    """FCFS: where a yielding car aims to stop, before the conflict point."""
+    zone_m: float = 0.4
+    """A car within this past a conflict point still counts as at it (the trainer uses the car length)."""
+    lane_keeping_freq_radps: float = 2.5
+    """Lane keeping d'' = -w^2 d - 2 zeta w d' (shared.features.lane_keeping_accel): natural frequency w."""
+    lane_keeping_damping: float = 1.0
+    """Its damping ratio zeta."""
 
 
 @dataclass
@@ -317,6 +327,8 @@ def validate(cfg: CarConfig) -> CarConfig:
         _require(getattr(cfg.safety, f.name) > 0, f"safety.{f.name}", "must be > 0")
     for f in fields(CaccSection):
         _require(getattr(cfg.cacc, f.name) >= 0, f"cacc.{f.name}", "must be >= 0")
+    _require(cfg.cacc.headway_s > 0 or cfg.cacc.standstill_m > 0, "cacc.headway_s",
+             "headway_s and standstill_m must not both be 0")
     _require(cfg.record.flush_period_s > 0, "record.flush_period_s", "must be > 0")
     return cfg
 

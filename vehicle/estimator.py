@@ -23,6 +23,7 @@ import numpy as np
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
 from marlcc.shared import estimation, sensors
+from marlcc.shared import features as shared_features
 from marlcc.shared.model import VehicleParams
 from marlcc.shared.track import Track, wrap_s
 from marlcc.shared.xp import wrap_angle
@@ -116,7 +117,8 @@ class BeliefEstimator:
         self._fresh_sigmas: np.ndarray | None = None
         self.expected_wall_range: dict[str, float] = {}
         """Mount -> range the walls alone give at the belief of the latest range update (the guard's reference)."""
-        points = MerweScaledSigmaPoints(STATE_DIM, alpha=0.5, beta=2.0, kappa=3.0 - STATE_DIM)
+        points = MerweScaledSigmaPoints(STATE_DIM, alpha=shared_features.UKF_SIGMA_ALPHA,
+                                        beta=shared_features.UKF_SIGMA_BETA, kappa=shared_features.UKF_SIGMA_KAPPA)
         self.ukf = _BatchedUKF(
             dim_x=STATE_DIM, dim_z=1, dt=0.05, hx=None, fx=self._fx, points=points,
             x_mean_fn=self.mean_x, residual_x=self.residual_x, state_add=self.add_x,

@@ -7,11 +7,11 @@
   replayed by sequence, other path) and counts drops per reason; `health` is the per-peer view.
 - `LinkEmulator` optionally delays and drops received messages (config `peers.inject_*`, off by
   default) so the HIL fleet can emulate lossy links on a clean loopback network.
-- `fuse_neighbour` age-compensates a neighbour's belief (its intended acceleration, covariance inflated
-  by the process noise over the age) and fuses it with the car's own observation of that neighbour
-  (own position + front range) by covariance intersection: consensus of two estimates of the same car
-  whose cross-correlation is unknown (the car's own position already used that neighbour's belief),
-  so CI rather than a Kalman product, which would count shared information twice.
+- `fuse_neighbour` age-compensates a neighbour's belief (its intended acceleration; covariance inflated
+  by the process noise over the age). The car's own view of its neighbours enters in two places, as in
+  the trainer: the front range updates the car's own belief against the belief of the car ahead
+  (`BeliefEstimator.update_ranges`), and the gap to the car ahead fuses that range with the message
+  (inverse variance, `features.find_ahead`).
 """
 
 from __future__ import annotations
@@ -141,22 +141,6 @@ class LinkEmulator:
         return out, lost
 
 
-def intersect_component(mean: np.ndarray, cov: np.ndarray, index: int, value: float, var: float,
-                        weight: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
-    """Fuse an independent estimate (value, var) of component `index` into (mean, cov) by covariance
-    intersection with fixed weight: 1/P' = w/P_ii + (1 - w)/var is consistent whatever the two estimates'
-    correlation (w = 1/2 never claims more than either alone would). The other components follow through
-    their cross-covariances (the Gaussian conditional on the fused component)."""
-    p_ii = cov[index, index]
-    info = weight / p_ii + (1.0 - weight) / var
-    fused_var = 1.0 / info
-    fused = fused_var * (weight * mean[index] / p_ii + (1.0 - weight) * value / var)
-    gain = cov[:, index] / p_ii
-    out_mean = mean + gain * (fused - mean[index])
-    out_cov = cov - np.outer(gain, cov[index, :]) * (1.0 - fused_var / p_ii)
-    return out_mean, 0.5 * (out_cov + out_cov.T)
-
-
 @dataclass(frozen=True)
 class FusedNeighbour:
     car_id: int
@@ -168,17 +152,13 @@ class FusedNeighbour:
     target_speed_mps: float
 
 
-def fuse_neighbour(msg: belief_codec.Belief, now_s: float, observed_s: tuple[float, float] | None = None,
-                   lap_m: float | None = None, noise: estimation.NoiseModel = estimation.NOISE) -> FusedNeighbour:
-    """A neighbour's belief age-compensated to now_s, fused (CI) with our observation (s, variance) of it."""
+def fuse_neighbour(msg: belief_codec.Belief, now_s: float, lap_m: float | None = None,
+                   noise: estimation.NoiseModel = estimation.NOISE) -> FusedNeighbour:
+    """A neighbour's belief carried to now_s: mean by its intended acceleration over the message age,
+    covariance inflated by the process noise over the age (as the trainer's neighbour view)."""
     age = max(0.0, now_s - msg.stamp_s)
-    mean = estimation.age_compensate(np.asarray(msg.mean, float), age, msg.accel_along_mps2)
+    mean = np.asarray(estimation.age_compensate(np.asarray(msg.mean, float), age, msg.accel_along_mps2))
     cov = np.asarray(msg.cov, float) + estimation.age_inflation(age, noise)
-    if observed_s is not None:
-        s_obs, var_obs = observed_s
-        if lap_m is not None:  # express the observation on the same lap as the mean
-            s_obs = mean[0] + (s_obs - mean[0] + 0.5 * lap_m) % lap_m - 0.5 * lap_m
-        mean, cov = intersect_component(mean, cov, 0, s_obs, var_obs)
     if lap_m is not None:
         mean[0] = mean[0] % lap_m
     return FusedNeighbour(msg.car_id, mean, cov, age, msg.accel_along_mps2, msg.target_speed_mps)

@@ -73,6 +73,7 @@ class Devices:
                                          calibration(cfg.calibration.throttle), d.motor_baud, d.reconnect_s)
         self.latest_range: dict[str, tuple[float, float]] = {}
         """Mount -> (arrival time, range m) of its latest valid reading."""
+        self.front_closing_mps = 0.0
 
     def start(self) -> None:
         self.imu.start()
@@ -106,10 +107,14 @@ class Devices:
             if readings:
                 t, mm = readings[-1]
                 rng = min(max(mm / 1000.0, sensors.ULTRASONIC_MIN_M), sensors.ULTRASONIC_MAX_M)
+                if mount == "front" and mount in self.latest_range:
+                    t_prev, prev = self.latest_range[mount]
+                    self.front_closing_mps = (prev - rng) / (t - t_prev) if t > t_prev else 0.0
                 self.latest_range[mount] = (t, rng)
                 out.ranges_new[mount] = rng
                 health.update("ranges", t)
         out.ranges_fresh = {m: r for m, (t, r) in self.latest_range.items() if now_s - t <= ranges_stale_s}
+        out.front_closing_mps = self.front_closing_mps if "front" in out.ranges_fresh else 0.0
         out.imu_age_s = health.age("imu", now_s)
         out.ranges_age_s = health.age("ranges", now_s)
         return out

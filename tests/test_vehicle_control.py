@@ -13,7 +13,7 @@ from marlcc.vehicle import control
 from marlcc.vehicle.config import CaccSection, SafetySection
 from marlcc.vehicle.features import NOTHING_AHEAD, Ahead, Conflict, find_ahead, next_conflict
 from marlcc.vehicle.peers import FusedNeighbour
-from marlcc.vehicle.safety import GuardInputs, SafetyGuard, collision_gap
+from marlcc.vehicle.safety import GuardInputs, SafetyGuard
 
 P = TOY_CAR
 C = CaccSection()
@@ -138,14 +138,3 @@ def test_guard_brakes_on_time_to_collision_and_min_gap():
     assert out.state == "min_gap"
     out = g.apply(0.8, 0.0, healthy(ahead_gap_m=1.0, ahead_closing_mps=0.1), 0.05)
     assert out.state == "ok"
-
-
-def test_an_unexplained_front_obstacle_counts_as_standing_still():
-    # The walls would give 0.9 m; the sensor reads 0.35 m and no belief explains it.
-    gap, closing = collision_gap(healthy(front_range_m=0.35, front_expected_m=0.9))
-    assert gap == 0.35 and closing == 0.8
-    # The same reading when the walls explain it is no obstacle.
-    assert collision_gap(healthy(front_range_m=0.9, front_expected_m=0.95))[0] == math.inf
-    # Explained by the car ahead: the measured gap with the belief's closing speed.
-    assert collision_gap(healthy(front_range_m=0.5, front_expected_m=2.0, ahead_gap_m=0.6,
-                                 ahead_closing_mps=0.1)) == (0.5, 0.1)

@@ -153,15 +153,10 @@ class CarBrain:
 
     # ------------------------------------------------------------------ guard
     def guard_inputs(self, sample: Sample) -> GuardInputs:
-        own = self.estimator.mean
-        front_expected = self.estimator.expected_wall_range.get("front")
         return GuardInputs(
-            speed_mps=float(own[3]), estimator_valid=self.valid(), imu_age_s=sample.imu_age_s,
-            ranges_age_s=sample.ranges_age_s,
-            ahead_gap_m=self.ahead.gap_m if self.ahead.present else None,
+            speed_mps=float(self.estimator.mean[3]), estimator_valid=self.valid(), imu_age_s=sample.imu_age_s,
+            ranges_age_s=sample.ranges_age_s, ahead_gap_m=self.ahead.gap_m if self.ahead.present else None,
             ahead_closing_mps=self.ahead.closing_speed_mps,
-            front_range_m=sample.ranges_fresh.get("front"),
-            front_expected_m=front_expected if "front" in sample.ranges_fresh else None,
         )
 
     def guard(self, decision: Decision, sample: Sample, dt: float) -> GuardedCommand:

@@ -5,9 +5,10 @@ In order (the first that applies names the guard state):
 2. estimator invalid (`SafetySection.max_position_std_m`) or inputs stale (`imu_stale_s`,
    `ranges_stale_s`) -> controlled stop: the speed set-point ramps down at `stop_decel_mps2`, the
    steering holds its last value (a car on a loop that straightened its wheels would leave the lane);
-3. time to collision below `ttc_brake_s`, or a gap below `min_gap_m`, to the car ahead (its belief)
-   or to an obstacle the front range sees closer than the walls explain -> brake: set-point 0 at once
-   (an emergency bypasses the speed rate limit);
+3. time to collision below `ttc_brake_s`, or a gap below `min_gap_m`, to what is ahead (the believed
+   car ahead fused with the front range, or an obstacle only the front range sees, closing at the
+   range rate: `features.find_ahead`) -> brake: set-point 0 at once (an emergency bypasses the speed
+   rate limit), whatever the state;
 4. always: speed in [0, max_speed], wheel angle within the servo end stop, steering rate limit
    `steer_rate_radps`, speed rise limit `speed_rate_mps2`.
 On exit the runtime sends neutral (`neutral_command`).
@@ -23,10 +24,6 @@ from marlcc.vehicle.config import SafetySection
 
 OK = "ok"
 STATES = ("ok", "nonfinite", "estimator_invalid", "imu_stale", "ranges_stale", "ttc_brake", "min_gap")
-UNEXPLAINED_RANGE_MARGIN_M = 0.15
-"""A front range this much shorter than the walls explain is an obstacle."""
-SAME_OBJECT_M = 0.3
-"""A front obstacle within this of the believed gap to the car ahead is that car."""
 
 
 @dataclass(frozen=True)
@@ -39,12 +36,9 @@ class GuardInputs:
     ranges_age_s: float
     """Time since the last valid range of any ultrasonic sensor (inf if never)."""
     ahead_gap_m: float | None = None
-    """Gap to the car ahead from its belief, if one is known."""
+    """Gap to whatever is ahead (`features.find_ahead`: the believed car, fused with the front range, or what
+    the front range alone sees closer than the walls explain), None if nothing."""
     ahead_closing_mps: float = 0.0
-    front_range_m: float | None = None
-    """Latest front ultrasonic range, if fresh."""
-    front_expected_m: float | None = None
-    """What the walls alone would give the front sensor at the believed pose."""
 
 
 @dataclass(frozen=True)
@@ -52,20 +46,6 @@ class GuardedCommand:
     speed_mps: float
     steering_rad: float
     state: str
-
-
-def collision_gap(g: GuardInputs) -> tuple[float, float]:
-    """(gap, closing speed) to the nearest thing ahead: the believed car ahead, or an unexplained range."""
-    gap, closing = math.inf, 0.0
-    if g.ahead_gap_m is not None:
-        gap, closing = g.ahead_gap_m, g.ahead_closing_mps
-    if g.front_range_m is not None and g.front_expected_m is not None:
-        if g.front_range_m < g.front_expected_m - UNEXPLAINED_RANGE_MARGIN_M:
-            if g.ahead_gap_m is not None and abs(g.front_range_m - g.ahead_gap_m) < SAME_OBJECT_M:
-                gap = g.front_range_m  # the car ahead, measured: trust the range, keep its closing speed
-            elif g.front_range_m < gap:
-                gap, closing = g.front_range_m, g.speed_mps  # unknown obstacle: assume it stands still
-    return gap, closing
 
 
 def time_to_collision(gap_m: float, closing_mps: float) -> float:
@@ -107,7 +87,8 @@ class SafetyGuard:
         if stop:
             speed_mps = max(0.0, self.last_speed_mps - lim.stop_decel_mps2 * dt)
         speed_mps = min(max(speed_mps, 0.0), max_speed, self.last_speed_mps + lim.speed_rate_mps2 * dt)
-        gap, closing = collision_gap(g)
+        gap = math.inf if g.ahead_gap_m is None else g.ahead_gap_m
+        closing = g.ahead_closing_mps
         collision = None
         if gap < lim.min_gap_m:
             collision = "min_gap"

@@ -63,6 +63,14 @@ def test_replayed_sequence_is_dropped():
     assert t.drops["replayed"] == 2 and t.peers[2].latest.seq == 5
 
 
+def test_a_restarted_peer_is_accepted_again():
+    t = table()
+    assert t.ingest(key(2), belief.encode(message(seq=500, stamp=NOW)), NOW) is None
+    later = NOW + 3.0  # it rebooted: sequence from 1, fresh stamps
+    assert t.ingest(key(2), belief.encode(message(seq=1, stamp=later)), later) is None
+    assert t.restarts == 1 and t.peers[2].latest.seq == 1 and t.drops["replayed"] == 0
+
+
 def test_own_messages_are_ignored_but_an_impostor_on_our_key_is_forged():
     t = table()
     assert t.ingest(key(1), belief.encode(message(car_id=1)), NOW) == "own"

@@ -65,6 +65,8 @@ class PeerTable:
         self.peers: dict[int, PeerState] = {}
         self.drops: dict[str, int] = dict.fromkeys(DROP_REASONS, 0)
         self.accepted = 0
+        self.restarts = 0
+        """Peers that came back with a reset sequence number."""
 
     def drop(self, reason: str, count: int = 1) -> str:
         self.drops[reason] += count
@@ -89,7 +91,11 @@ class PeerTable:
             return self.drop("future")
         state = self.peers.get(key_id)
         if state is not None and msg.seq <= state.latest.seq:
-            return self.drop("replayed")
+            # A lower sequence with a stamp well past the last accepted one is a restarted peer, not a replay
+            # (a replayed message carries its old stamp, and is stale by then anyway).
+            if msg.stamp_s <= state.latest.stamp_s + self.stale_after_s:
+                return self.drop("replayed")
+            self.restarts += 1
         if msg.path_id != self.path_id:
             return self.drop("other_path")
         if state is None:

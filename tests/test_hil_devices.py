@@ -190,3 +190,34 @@ def test_motor_off_is_neutral_and_stuck_holds(world):
     finally:
         os.close(fd)
         emu.port.close()
+
+
+def test_slow_motor_applies_one_command_update_in_k_and_delayed_replays_late(world):
+    emu = MotorEmulator(world, 0, CAL, no_faults("motor", 2, "0.motor=slow:5@0-10", "0.motor=delayed:0.3@10"))
+    fd = open_slave(emu.port.path)
+    try:
+        applied = []
+        for i in range(10):  # 20 Hz commands, 200 Hz polls
+            os.write(fd, CAL.throttle.command(0.1 * (i + 1)))
+            for k in range(10):
+                emu.poll(0.05 * i + 0.005 * k)
+            applied.append(round(float(emu.output[0]), 2))
+        assert applied == [0.1] * 5 + [0.6] * 5
+        t = 10.0
+
+        def play(until: float) -> float:
+            nonlocal t
+            while t < until - 1e-9:
+                emu.poll(t)
+                t += 0.005
+            return round(float(emu.output[0]), 2)
+
+        os.write(fd, CAL.throttle.command(1.5))
+        assert play(10.2) == 1.0  # 0.3 s behind: still what was commanded before 10.0
+        assert play(10.35) == 1.5
+        os.write(fd, CAL.throttle.command(2.0))
+        assert play(10.6) == 1.5
+        assert play(10.7) == 2.0
+    finally:
+        os.close(fd)
+        emu.port.close()

@@ -206,6 +206,7 @@ class MotorEmulator:
         self.timeouts = 0
         """Times the serial timeout sent the outputs home."""
         self._timed_out = True
+        self._fresh = False
 
     def poll(self, now: float) -> None:
         data = self.port.read()
@@ -222,6 +223,7 @@ class MotorEmulator:
                 pulse = min(c.max_us, max(c.min_us, target_quarter_us / 4.0))
                 self.commanded[index] = c.value(pulse)
                 self.last_command_s = now
+                self._fresh = True
                 self.commands += 1
                 return
         self.unknown_channel += 1
@@ -237,6 +239,9 @@ class MotorEmulator:
             return
         if "stuck" in active:  # the outputs freeze where they were at the onset
             return
+        if not self._fresh and "delayed" not in active:  # nothing new: hold (a delay replays the past every tick)
+            return
+        self._fresh = False
         out = self.injector.transform(now, self.commanded.copy())
         if out is not None:  # None: a slow or intermittent controller holds its last output
             self.output = np.array([max(0.0, out[0]), out[1]])

@@ -124,11 +124,11 @@ def endpoint(port: int) -> str:
 
 
 def car_config_dict(car: int, options: FleetOptions, start_s_m: float, ports: list[int], device_paths: dict,
-                    fleet_name: str, run_dir: Path) -> dict[str, Any]:
+                    fleet_name: str, run_dir: Path, track_name: str = "testbed") -> dict[str, Any]:
     """One car's config (the runtime's schema, validated by its own writer): ptys, endpoints, controller, start."""
     peers = {"inject_seed": options.seed * 1000 + car, **F.link_settings(options.faults, car)}
     data: dict[str, Any] = {
-        "car": {"id": car, "fleet": fleet_name, "track": "testbed", "params": "toy", "start_s_m": float(start_s_m)},
+        "car": {"id": car, "fleet": fleet_name, "track": track_name, "params": "toy", "start_s_m": float(start_s_m)},
         "devices": device_paths,
         "zenoh": {
             "listen": [endpoint(ports[car])],
@@ -284,6 +284,21 @@ class FleetResult:
     device_stats: dict
 
 
+@dataclass
+class _RunClock:
+    """Book-keeping of one run's real-time loop."""
+
+    start_mono: float
+    world_cpu_start: float
+    steps_done: int = 0
+    overrun_steps: int = 0
+    late_ticks: int = 0
+    ready_mono: float | None = None
+    """Monotonic time when every car had published a status (driving starts)."""
+    ready_wall: float | None = None
+    ready_index: int = 0
+
+
 class Fleet:
     """Owns the world, the ptys, the monitor and the runtime processes; `with Fleet(...) as f: f.run()`."""
 
@@ -343,7 +358,8 @@ class Fleet:
         device_paths = self._build_devices()
         s0, _, _ = self.track.to_track(self.world.x[:, 0], self.world.x[:, 1], self.world.x[:, 2])
         for car in range(opts.cars):
-            data = car_config_dict(car, opts, float(s0[car]), ports, device_paths[car], self.fleet_name, self.run_dir)
+            data = car_config_dict(car, opts, float(s0[car]), ports, device_paths[car], self.fleet_name, self.run_dir,
+                                   self.track.name)
             data["devices"]["motor"] = "/dev/null"  # placeholder for the schema check; replaced below
             cfg = car_config.from_dict(data)
             motor = MotorEmulator(self.world, car, motor_calibration(cfg), self._injector(car, "motor", 2),
@@ -406,74 +422,24 @@ class Fleet:
         opts = self.options
         dt = 1.0 / opts.world_rate_hz
         previous = {s: signal.signal(s, self._handle_signal) for s in (signal.SIGTERM, signal.SIGINT)}
-        start_mono = time.monotonic()
-        ready_mono: float | None = None
-        ready_wall: float | None = None
-        ready_index = 0
-        next_view = start_mono
-        steps_done = 0
-        world_cpu_start = _own_cpu_s()
-        overrun_steps = 0
-        late_ticks = 0
-        end_reason, exit_code = "duration", EXIT_OK
+        clock = _RunClock(start_mono=time.monotonic(), world_cpu_start=_own_cpu_s())
+        next_check = clock.start_mono
+        outcome: tuple[str, int] | None = None
         try:
-            while True:
+            while outcome is None:
                 now_mono = time.monotonic()
-                elapsed = now_mono - start_mono
-                due = int(elapsed / dt) - steps_done
-                if due > MAX_CATCH_UP_STEPS:  # starved for long: drop the backlog rather than run the world fast
-                    overrun_steps += due - 1
-                    steps_done += due - 1
-                    due = 1
-                if due > 1:
-                    late_ticks += 1
-                wall = time.time()
-                for _ in range(max(0, due)):
-                    for motor in self.motors:
-                        motor.poll(elapsed)
-                    self.world.step(dt, wall)
-                    steps_done += 1
-                    for dev in (*self.imu, *self.ultrasonic):
-                        dev.poll(elapsed)
+                elapsed = now_mono - clock.start_mono
+                self._play_world(clock, elapsed, dt)
                 if self._stop_signal is not None:
-                    end_reason, exit_code = f"signal {signal.Signals(self._stop_signal).name}", EXIT_INTERRUPTED
-                    break
-                if now_mono >= next_view:
-                    next_view = now_mono + 0.5
-                    self._take_messages(now_mono)
-                    for st in self.proc_stats:
-                        st.sample()
-                    dead = self._check_processes()
-                    if dead:
-                        end_reason, exit_code = dead, EXIT_NOT_ANSWERING
-                        break
-                    if ready_mono is None and all(r.status_count for r in self.records):
-                        ready_mono, ready_wall, ready_index = now_mono, wall, self.world.truth.size
-                        for inj in self.injectors:
-                            inj.origin_s = elapsed
-                        for st in self.proc_stats:
-                            st.cpu_s_start = st.cpu_s_end
-                        world_cpu_start = _own_cpu_s()
-                    if ready_mono is None and elapsed > opts.startup_timeout_s:
-                        silent = [r.car for r in self.records if not r.status_count]
-                        end_reason = f"cars {silent} published no status within {opts.startup_timeout_s:.0f} s"
-                        exit_code = EXIT_STARTUP
-                        break
-                    if ready_mono is not None:
-                        silent = [r.car for r in self.records
-                                  if r.last_status_s is not None and now_mono - r.last_status_s > opts.answer_timeout_s]
-                        if silent:
-                            end_reason = f"cars {silent} stopped answering (no status for {opts.answer_timeout_s} s)"
-                            exit_code = EXIT_NOT_ANSWERING
-                            break
-                        if now_mono - ready_mono >= opts.duration_s:
-                            break
-                    if self.on_view is not None:
-                        self.on_view(self, -1.0 if ready_mono is None else now_mono - ready_mono)
-                time.sleep(max(0.0, start_mono + (steps_done + 1) * dt - time.monotonic()))
+                    outcome = f"signal {signal.Signals(self._stop_signal).name}", EXIT_INTERRUPTED
+                elif now_mono >= next_check:
+                    next_check = now_mono + 0.5
+                    outcome = self._supervise(clock, now_mono, elapsed)
+                time.sleep(max(0.0, clock.start_mono + (clock.steps_done + 1) * dt - time.monotonic()))
         finally:
             for s, handler in previous.items():
                 signal.signal(s, handler)
+        end_reason, exit_code = outcome
         self._take_messages(time.monotonic())
         for st in self.proc_stats:
             st.sample()
@@ -482,10 +448,60 @@ class Fleet:
         usage = resource.getrusage(resource.RUSAGE_SELF)
         return FleetResult(
             options=opts, world=self.world, cars=self.records, proc_stats=self.proc_stats,
-            ready_wall_s=ready_wall, ready_index=ready_index, end_reason=end_reason, exit_code=exit_code,
-            world_cpu_s=_own_cpu_s() - world_cpu_start, world_rss_peak_mb=usage.ru_maxrss / 1024.0,
-            overrun_steps=overrun_steps, late_ticks=late_ticks, device_stats=self.device_stats(),
+            ready_wall_s=clock.ready_wall, ready_index=clock.ready_index, end_reason=end_reason,
+            exit_code=exit_code, world_cpu_s=_own_cpu_s() - clock.world_cpu_start,
+            world_rss_peak_mb=usage.ru_maxrss / 1024.0, overrun_steps=clock.overrun_steps,
+            late_ticks=clock.late_ticks, device_stats=self.device_stats(),
         )
+
+    def _play_world(self, clock: _RunClock, elapsed: float, dt: float) -> None:
+        """The world steps due by now (catching up after a late wake-up), each with the devices' I/O."""
+        due = int(elapsed / dt) - clock.steps_done
+        if due > MAX_CATCH_UP_STEPS:  # starved for long: drop the backlog rather than run the world fast
+            clock.overrun_steps += due - 1
+            clock.steps_done += due - 1
+            due = 1
+        if due > 1:
+            clock.late_ticks += 1
+        wall = time.time()
+        for _ in range(max(0, due)):
+            for motor in self.motors:
+                motor.poll(elapsed)
+            self.world.step(dt, wall)
+            clock.steps_done += 1
+            for dev in (*self.imu, *self.ultrasonic):
+                dev.poll(elapsed)
+
+    def _supervise(self, clock: _RunClock, now_mono: float, elapsed: float) -> tuple[str, int] | None:
+        """Twice a second: messages, process health, readiness, timeouts, the live view; an outcome ends the run."""
+        opts = self.options
+        self._take_messages(now_mono)
+        for st in self.proc_stats:
+            st.sample()
+        dead = self._check_processes()
+        if dead:
+            return dead, EXIT_NOT_ANSWERING
+        if clock.ready_mono is None:
+            if all(r.status_count for r in self.records):
+                clock.ready_mono, clock.ready_wall, clock.ready_index = now_mono, time.time(), self.world.truth.size
+                clock.world_cpu_start = _own_cpu_s()
+                for inj in self.injectors:
+                    inj.origin_s = elapsed
+                for st in self.proc_stats:
+                    st.cpu_s_start = st.cpu_s_end
+            elif elapsed > opts.startup_timeout_s:
+                silent = [r.car for r in self.records if not r.status_count]
+                return f"cars {silent} published no status within {opts.startup_timeout_s:.0f} s", EXIT_STARTUP
+        else:
+            silent = [r.car for r in self.records
+                      if r.last_status_s is not None and now_mono - r.last_status_s > opts.answer_timeout_s]
+            if silent:
+                return f"cars {silent} stopped answering (no status for {opts.answer_timeout_s} s)", EXIT_NOT_ANSWERING
+            if now_mono - clock.ready_mono >= opts.duration_s:
+                return "duration", EXIT_OK
+        if self.on_view is not None:
+            self.on_view(self, -1.0 if clock.ready_mono is None else now_mono - clock.ready_mono)
+        return None
 
     def device_stats(self) -> dict:
         """Per car: bytes and frames the emulated devices sent, motor commands and timeouts, faults applied."""

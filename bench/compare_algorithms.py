@@ -26,35 +26,53 @@ from marlcc.trainer import cli, evaluate, plots
 from marlcc.trainer.algos import ppo
 
 
-def episodes_to_95(csv_path: pathlib.Path) -> float | None:
-    rows = list(csv.DictReader(csv_path.open()))
-    pts = [(int(r["episodes"]), float(r["episode_return"])) for r in rows if r["episode_return"] not in ("", "nan")]
-    if len(pts) < 2:
+def episodes_to_95(csv_path: pathlib.Path, smooth: int = 3) -> float | None:
+    """Training episodes finished when the smoothed return first reaches initial + 0.95 (best - initial)."""
+    rows = [r for r in csv.DictReader(csv_path.open()) if r["episode_return"] not in ("", "nan")]
+    if len(rows) < smooth + 1:
         return None
-    cum = np.cumsum([int(r["episodes"]) for r in rows])
-    idx = [i for i, r in enumerate(rows) if r["episode_return"] not in ("", "nan")]
-    ret = np.array([p[1] for p in pts])
+    episodes = np.cumsum([int(r["episodes"]) for r in rows])
+    ret = np.convolve([float(r["episode_return"]) for r in rows], np.ones(smooth) / smooth, mode="valid")
     target = ret[0] + 0.95 * (ret.max() - ret[0])
-    first = int(np.argmax(ret >= target))
-    return float(cum[idx[first]])
+    return float(episodes[smooth - 1 + int(np.argmax(ret >= target))])
+
+
+DEFAULT_ENV = ("testbed:human_fraction=0.0", "testbed:horizon_s=20", "ring:num_agents=10", "ring:horizon_s=20")
+"""testbed as the HIL fleet drives it (five policy cars), ring at N = 10; 20 s episodes for more curve points."""
+
+
+def scenario_kwargs(items: list[str], scenario: str) -> dict[str, object]:
+    """`SCENARIO:KEY=JSON` items -> the keyword arguments of one scenario."""
+    out: dict[str, object] = {}
+    for item in items:
+        name, _, assignment = item.partition(":")
+        key, sep, value = assignment.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--env expects SCENARIO:KEY=VALUE, got {item!r}")
+        if name == scenario:
+            out[key] = json.loads(value)
+    return out
 
 
 def train_run(scenario: str, algorithm: str, seed: int, a: argparse.Namespace) -> pathlib.Path:
+    kwargs = scenario_kwargs(a.env, scenario)
     args = ppo.Args(scenario=scenario, algorithm=algorithm, seed=seed, total_env_steps=a.budget,
-                    num_envs=a.envs, num_steps=a.steps)
+                    num_envs=a.envs, num_steps=a.steps, env_kwargs=kwargs)
     run_dir = a.runs_root / args.run_name
     ckpt = run_dir / "checkpoint.pt"
     if ckpt.exists() and torch.load(ckpt, weights_only=False)["iteration"] >= args.num_iterations:
         return run_dir
     argv = ["train", "--scenario", scenario, "--algorithm", algorithm, "--seed", str(seed), "--budget",
             str(a.budget), "--num-envs", str(a.envs), "--num-steps", str(a.steps), "--run-dir", str(run_dir),
-            "--no-tensorboard", "--quiet"]
+            "--torch-threads", str(a.threads), "--no-tensorboard", "--quiet"]
+    argv += [x for k, v in kwargs.items() for x in ("--env", f"{k}={json.dumps(v)}")]
     cli.main(argv + (["--resume"] if ckpt.exists() else []))
     return run_dir
 
 
 def evaluate_env(scenario: str, a: argparse.Namespace, seed: int):
-    args = ppo.Args(scenario=scenario, num_envs=a.eval_envs, num_steps=1, total_env_steps=a.eval_envs, seed=seed)
+    args = ppo.Args(scenario=scenario, num_envs=a.eval_envs, num_steps=1, total_env_steps=a.eval_envs, seed=seed,
+                    env_kwargs=scenario_kwargs(a.env, scenario))
     return ppo.make_env(args)
 
 
@@ -75,6 +93,9 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=64)
     p.add_argument("--eval-episodes", type=int, default=4)
     p.add_argument("--eval-envs", type=int, default=4)
+    p.add_argument("--env", nargs="+", default=list(DEFAULT_ENV), metavar="SCENARIO:KEY=JSON",
+                   help=f"scenario keywords (default: {' '.join(DEFAULT_ENV)})")
+    p.add_argument("--threads", type=int, default=1, help="torch threads per training run")
     p.add_argument("--runs-root", type=pathlib.Path, default=pathlib.Path("runs/compare"))
     p.add_argument("--json", type=pathlib.Path)
     p.add_argument("--png", type=pathlib.Path)
@@ -105,7 +126,8 @@ def main() -> None:
     def fmt(s: dict[str, float | None], digits: int = 2) -> str:
         return "n/a" if s["mean"] is None else f"{s['mean']:.{digits}f} +- {s['std']:.{digits}f}"
 
-    print(f"\n{a.budget:,} frames per run, seeds {a.seeds}, {a.eval_episodes} evaluation episodes per seed")
+    print(f"\n{a.budget:,} frames per run, seeds {a.seeds}, {a.eval_episodes} evaluation episodes per seed, "
+          f"env {' '.join(a.env)}")
     print(f"{'scenario':<9}{'method':<8}{'return':>22}{'episodes to 95%':>22}{'collisions/ep':>18}"
           f"{'spacing RMS m':>18}")
     for r in rows:
@@ -115,7 +137,8 @@ def main() -> None:
         plots.plot_curves(csvs, a.png, title=f"{a.budget:,} frames, {len(a.seeds)} seeds")
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps({"budget": a.budget, "seeds": a.seeds, "rows": rows}, indent=2))
+        a.json.write_text(json.dumps({"budget": a.budget, "seeds": a.seeds, "env": a.env, "envs": a.envs,
+                                      "steps": a.steps, "eval_episodes": a.eval_episodes, "rows": rows}, indent=2))
 
 
 if __name__ == "__main__":

@@ -103,11 +103,17 @@ def onnx_policy(path: str, action_scale: torch.Tensor | None = None) -> Policy:
 
 
 def controller_policy(env: VecEnv, name: str) -> Policy:
-    """A classical controller of the simulator (reads the env's own state, ignores obs)."""
-    fn = getattr(env, "controller_actions", None)
-    if fn is None:
-        raise ValueError(f"this simulator has no classical controllers (env.controller_actions) for {name!r}")
-    return lambda obs: fn(name)
+    """A classical controller of the simulator (CACC or IDM, with FCFS crossing) on the observation."""
+    from marlcc.trainer.sim import controllers
+
+    cfg = getattr(env, "ctrl", None)
+    if cfg is None:
+        raise ValueError(f"controller {name!r} needs a FleetEnv (its `ctrl` spacing-policy configuration)")
+    if name == "cacc":
+        return lambda obs: controllers.cacc_actions(obs, cfg)
+    if name == "idm":
+        return lambda obs: controllers.idm_actions(obs, env.scenario.idm, cfg)
+    raise ValueError(f"unknown controller {name!r}; known: cacc, idm")
 
 
 def run_episodes(env: VecEnv, policy: Policy, episodes: int, seed: int, max_steps: int = 100_000

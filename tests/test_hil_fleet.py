@@ -12,6 +12,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -97,6 +98,24 @@ def test_fleet_one_imu_stuck(tmp_path):
 
     # the frozen IMU reached car 2 as bytes only, and its estimator stopped trusting it
     assert all(imu_use("2") < imu_use(c) - 0.1 for c in report["cars"] if c != "2")
+
+
+def test_fleet_imu_garbage_brings_a_controlled_stop(tmp_path):
+    """Garbage on the IMU line: the runtime sees only bad checksums, its guard stops the car, then it drives on."""
+    run_dir = tmp_path / "run"
+    cmd = [str(HIL), "fleet", "--cars", "1", "--duration", "12", "--no-live", "--no-record", "--controller", "cacc",
+           "--fault", "0.imu=garbage@4-8", "--run-dir", str(run_dir), "--report", str(tmp_path / "r.json")]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["devices"]["0"]["faults_applied"]["imu"]["garbage"] > 300
+    assert report["cars"]["0"]["guard_counts"]["imu_stale"] > 0
+    trace = np.load(run_dir / "trace.npz")
+    t = trace["t"] - trace["t"][0]
+    speed = trace["x"][:, 0, 3]
+    assert speed[(t > 1.0) & (t < 4.0)].min() > 0.3  # driving before the fault
+    assert speed[(t > 6.0) & (t < 8.0)].max() < 0.05  # stopped while the IMU talks garbage
+    assert speed[t > 11.0].max() > 0.3  # and on its way again after it
 
 
 def start_small_fleet(tmp_path: pathlib.Path) -> tuple[subprocess.Popen, pathlib.Path]:

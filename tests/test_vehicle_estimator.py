@@ -179,3 +179,17 @@ def test_heading_and_lap_wrap_in_residuals_and_means():
     for _ in range(5):
         est.predict(DT, np.array([0.8, 0.0]))
     assert est.mean[0] < 1.0 and est.std()[0] < 0.05
+
+
+def test_an_ambiguous_beam_is_skipped_not_fused():
+    # Sigma points disagree about what a beam sees (a wall for some, an opening for others): the reading
+    # would drag the belief towards whichever half matches, and the wide spread would let anything pass.
+    est = BeliefEstimator(P, tracks.testbed(), np.array([1.0, 0.0, 0.0, 0.8, 0.0]), np.eye(5) * 1e-3)
+    sigmas = est._sigma_points()
+    sharp = np.full(len(sigmas), 0.50) + 0.001 * np.arange(len(sigmas))
+    bimodal = np.where(np.arange(len(sigmas)) % 2 == 0, 0.6, 4.5)
+    before = est.mean
+    res = est._update(np.array([0.5, 0.6]), np.stack([sharp, bimodal], axis=1), sigmas, np.full(2, 0.03**2),
+                      per_component_gate=True, max_spread=0.15)
+    assert res.used == 1 and res.rejected == 1 and res.ambiguous == 1
+    assert np.max(np.abs(est.residual_x(est.mean, before))) < 0.05

@@ -10,7 +10,9 @@ car the front sensor sees. Specifics of the car's filter:
 - Sigma points are propagated and measured as one batch (the shared models are array-generic), and
   regenerated before every update, so sequential updates (IMU, then ranges) are correct.
 - Every update is NIS-gated (chi-square 99.9 %): a range beam is gated on its own first (a beam that
-  sees an unexpected obstacle is dropped, the others still update), then the kept set jointly.
+  sees an unexpected obstacle is dropped, the others still update), then the kept set jointly. A beam
+  whose prediction is ambiguous (sigma points disagree by more than AMBIGUOUS_RANGE_STD_M: it grazes an
+  edge or an opening) is skipped before gating.
 - After every step P is symmetrised and, if a Cholesky factorisation fails, its eigenvalues floored.
 - A sensor that has nothing this tick is simply not updated: predict only.
 """
@@ -32,6 +34,8 @@ STATE_DIM = 5
 CHI2_999 = (10.828, 13.816, 16.266, 18.467, 20.515, 22.458, 24.322, 26.124)
 """99.9 % quantiles of the chi-square distribution with 1..8 degrees of freedom (the NIS gates)."""
 EIGEN_FLOOR = 1e-9
+AMBIGUOUS_RANGE_STD_M = 0.15
+"""A beam whose predicted range spreads more than this over the sigma points is not used (see `_update`)."""
 WALLS_REUSE_M = 0.15
 WALLS_REUSE_RAD = 0.05
 
@@ -60,6 +64,8 @@ class GateResult:
     """Components gated out as outliers."""
     nis: float
     """Normalised innovation squared of the kept set (nan if none)."""
+    ambiguous: int = 0
+    """Of the rejected components, those skipped because their prediction was ambiguous."""
 
 
 @dataclass
@@ -69,6 +75,7 @@ class EstimatorCounters:
     imu_rejected: int = 0
     range_updates: int = 0
     ranges_rejected: int = 0
+    ranges_ambiguous: int = 0
     gap_updates: int = 0
     pd_repairs: int = 0
 
@@ -194,22 +201,30 @@ class BeliefEstimator:
         self.counters.predicts += 1
 
     def _update(self, z: np.ndarray, sigmas_h: np.ndarray, sigmas: np.ndarray, R_diag: np.ndarray,
-                per_component_gate: bool) -> GateResult:
-        """Gated UKF update from measurement sigma points [N, m] (components independent, diagonal R)."""
+                per_component_gate: bool, max_spread: float = np.inf) -> GateResult:
+        """Gated UKF update from measurement sigma points [N, m] (components independent, diagonal R).
+
+        A component whose sigma-point predictions spread by more than `max_spread` (1 sigma) is skipped as
+        ambiguous: there the measurement function is locally discontinuous (a beam that hits a wall from
+        some sigma points and passes through an opening from others), the Gaussian update would pull the
+        belief towards whichever sigma points happen to match, and the wide S would let any reading pass.
+        """
         Wm, Wc = self.ukf.Wm, self.ukf.Wc
         zp, S = self._unscented(sigmas_h, Wm, Wc, np.diag(R_diag))
         y = z - zp
         keep = np.isfinite(y)
+        ambiguous = keep & (np.diag(S) - R_diag > max_spread * max_spread)
+        keep &= ~ambiguous
         if per_component_gate:
             keep &= y * y <= CHI2_999[0] * np.diag(S)
         if not keep.any():
-            return GateResult(0, len(z), float("nan"))
+            return GateResult(0, len(z), float("nan"), int(ambiguous.sum()))
         idx = np.nonzero(keep)[0]
         S_k, y_k = S[np.ix_(idx, idx)], y[idx]
         S_inv = np.linalg.inv(S_k)
         nis = float(y_k @ S_inv @ y_k)
         if nis > CHI2_999[len(idx) - 1]:
-            return GateResult(0, len(z), nis)
+            return GateResult(0, len(z), nis, int(ambiguous.sum()))
         dx = self.residual_x(sigmas, self.ukf.x)
         dz = sigmas_h[:, idx] - zp[idx]
         Pxz = (dx * Wc[:, None]).T @ dz
@@ -218,7 +233,7 @@ class BeliefEstimator:
         self.ukf.P = self.ukf.P - K @ S_k @ K.T
         self._repair()
         self._fresh_sigmas = None
-        return GateResult(len(idx), len(z) - len(idx), nis)
+        return GateResult(len(idx), len(z) - len(idx), nis, int(ambiguous.sum()))
 
     def _sigma_points(self) -> np.ndarray:
         """Sigma points of the current x, P (those of the prediction if no update came since)."""
@@ -289,7 +304,8 @@ class BeliefEstimator:
                 R[i] = self.noise.gap_std_m**2 + ahead.var_s_m2
                 self.counters.gap_updates += 1
         z = np.array([ranges_m[n] for n in names], dtype=np.float64)
-        result = self._update(z, sigmas_h, sigmas, R, per_component_gate=True)
+        result = self._update(z, sigmas_h, sigmas, R, per_component_gate=True, max_spread=AMBIGUOUS_RANGE_STD_M)
         self.counters.range_updates += result.used
         self.counters.ranges_rejected += result.rejected
+        self.counters.ranges_ambiguous += result.ambiguous
         return result

@@ -267,7 +267,7 @@ class Runtime:
                       "gap_m": round(self.brain.ahead.gap_m, 4),
                       "closing_mps": round(self.brain.ahead.closing_speed_mps, 4)},
             "peers": {"heard": [h.__dict__ for h in self.table.health(t.wall_s)], "drops": self.table.drops,
-                      "accepted": self.table.accepted},
+                      "accepted": self.table.accepted, "restarts": self.table.restarts},
             "inputs": self.health.view(t.now_s),
             "estimator": est.counters.__dict__,
             "devices": self.devices.health(),

@@ -105,8 +105,9 @@ def test_sigterm_sends_neutral_closes_the_log_exits_0_and_the_log_replays_exactl
     assert res.returncode == 0 and json.loads((tmp_path / "replay.json").read_text())["ticks"] == report["ticks"]
 
 
-def test_replay_reports_a_changed_controller(tmp_path):
+def test_replay_reports_a_changed_controller(tmp_path, monkeypatch):
     world = LoopbackWorld([0.5], seed=5).start()
+    from marlcc.vehicle import replay as replay_module
     from marlcc.vehicle.runtime import Runtime
 
     cfg = world.config(world.cars[0], zenoh={"listen": ["tcp/127.0.0.1:27502"]})
@@ -119,9 +120,7 @@ def test_replay_reports_a_changed_controller(tmp_path):
         rt.close()
         world.close()
     assert replay_log(log)["first_difference_tick"] is None
-    # Edit the recorded config (a different gain): replay must see different commands.
-    from marlcc.vehicle import replay as replay_module
-
+    # Replay with a different gain than the one recorded: the commands must differ, and replay must say so.
     original = replay_module.from_dict
 
     def changed(data):
@@ -129,11 +128,8 @@ def test_replay_reports_a_changed_controller(tmp_path):
         cfg.cacc.cruise_gain *= 2.0
         return cfg
 
-    replay_module.from_dict = changed
-    try:
-        report = replay_log(log)
-    finally:
-        replay_module.from_dict = original
+    monkeypatch.setattr(replay_module, "from_dict", changed)
+    report = replay_log(log)
     assert report["first_difference_tick"] is not None and report["max_speed_diff_mps"] > 1e-3
 
 

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import torch
 
-from marlcc.shared import estimation, features
+from marlcc.shared import estimation, features, sensors
 from marlcc.shared.estimation import NOISE, NoiseModel
 from marlcc.shared.model import STATE_DIM, VehicleParams
 from marlcc.shared.xp import wrap_angle
@@ -31,6 +31,8 @@ _WM0 = _LAMBDA / (STATE_DIM + _LAMBDA)
 _WC0 = _WM0 + 1.0 - features.UKF_SIGMA_ALPHA ** 2 + features.UKF_SIGMA_BETA
 _WI = 1.0 / (2.0 * (STATE_DIM + _LAMBDA))
 GATE_SIGMA = 3.0
+ASSOCIATED_PER_RAY = 3
+"""Segments kept per ray by the data association (`associate`): the hit one and its two neighbours."""
 
 
 @dataclass
@@ -125,15 +127,74 @@ def imu_model(u: torch.Tensor, params: VehicleParams) -> Callable[[torch.Tensor]
     return lambda pts: estimation.hx_imu(pts, u.unsqueeze(-2), params)
 
 
-def range_model(routes: RouteMap, route: torch.Tensor, walls: tuple[torch.Tensor, ...], mounts
-                ) -> Callable[[torch.Tensor], torch.Tensor]:
-    """hx_ranges on sigma points in atlas coordinates, walls [E, N, K] broadcast over the sigma axis."""
+def ray_fan(rays_per_beam: int) -> list[float]:
+    """Angular offsets of the rays across a beam's cone, as `shared.sensors.cast_ranges` casts them."""
+    if rays_per_beam == 1:
+        return [0.0]
+    return [sensors.ULTRASONIC_BEAM_HALF_ANGLE_RAD * (2.0 * i / (rays_per_beam - 1) - 1.0)
+            for i in range(rays_per_beam)]
+
+
+def _beam_rays(z_g: torch.Tensor, routes: RouteMap, mounts, rays_per_beam: int):
+    """Ray origins and directions [..., B, R] from track-frame states in atlas coordinates."""
+    x, y, heading = estimation.world_pose(z_g, routes.arrays)
+    ox, oy, ang = sensors.beam_origins(x, y, heading, mounts)
+    a = ang.unsqueeze(-1) + torch.tensor(ray_fan(rays_per_beam), device=z_g.device)
+    return ox.unsqueeze(-1), oy.unsqueeze(-1), torch.cos(a), torch.sin(a)
+
+
+def associate(mean: torch.Tensor, routes: RouteMap, route: torch.Tensor, segments: tuple[torch.Tensor, ...],
+              mounts, rays_per_beam: int, per_ray: int = ASSOCIATED_PER_RAY):
+    """Data association at the mean: the segment each ray hits and its neighbours, from candidates [E, N, M].
+
+    Returns the associated segments (x1, y1, x2, y2) [E, N, B, R, per_ray] and hit [E, N, B, R, per_ray]
+    (False: the ray hits nothing in range at the mean).
+    Candidates are sorted by wall index, so the neighbours of the hit in the list are the adjacent pieces
+    of the same polyline wall (or edges of the same car box): a sigma point's ray may move on to them.
+    """
+    ox, oy, dx, dy = _beam_rays(routes.global_z(mean, route), routes, mounts, rays_per_beam)
+    x1, y1, x2, y2 = (s[..., None, None, :] for s in segments)  # [E, N, 1, 1, M]
+    dist = sensors.ray_segment_distance(ox.unsqueeze(-1), oy.unsqueeze(-1), dx.unsqueeze(-1), dy.unsqueeze(-1),
+                                        x1, y1, x2, y2, 1.0e9)
+    best, nearest = dist.min(dim=-1, keepdim=True)
+    spread = torch.arange(per_ray, device=mean.device) - per_ray // 2
+    idx = (nearest + spread).clamp(0, dist.shape[-1] - 1)
+    seg = tuple(s[..., None, None, :].expand(*dist.shape).gather(-1, idx) for s in segments)
+    return seg, (best <= sensors.ULTRASONIC_MAX_M + 1.0).expand(*idx.shape)
+
+
+def range_model(routes: RouteMap, route: torch.Tensor, assoc: tuple[torch.Tensor, ...], hit: torch.Tensor,
+                mounts, rays_per_beam: int) -> Callable[[torch.Tensor], torch.Tensor]:
+    """Expected ranges of sigma points [E, N, 11, 5]: each ray against its associated segments only.
+
+    This is `shared.estimation.hx_ranges` restricted to the walls/cars seen at the mean (the same ray
+    geometry, `shared.sensors.ray_segment_distance`, the same cone, limits and nearest-ray rule),
+    which keeps the cost at a few segments per ray and sigma point instead of every candidate.
+    """
     r = route.unsqueeze(-1)
-    segs = tuple(w.unsqueeze(-2) for w in walls)
+    seg = tuple(s.unsqueeze(-4) for s in assoc)  # [E, N, 1, B, R, K]
+    miss = ~hit.unsqueeze(-4)
 
     def hx(pts: torch.Tensor) -> torch.Tensor:
         pts_g = torch.cat([(pts[..., 0] + routes.offset[r]).unsqueeze(-1), pts[..., 1:]], dim=-1)
-        return estimation.hx_ranges(pts_g, routes.arrays, segs, mounts, rays_per_beam=1)
+        ox, oy, dx, dy = (v.unsqueeze(-1) for v in _beam_rays(pts_g, routes, mounts, rays_per_beam))
+        far = sensors.ULTRASONIC_MAX_M
+        dist = sensors.ray_segment_distance(ox, oy, dx, dy, *seg, far)
+        dist = torch.where(miss, torch.full_like(dist, far), dist)
+        return torch.clamp(dist.amin(-1).amin(-1), sensors.ULTRASONIC_MIN_M, sensors.ULTRASONIC_MAX_M)
+
+    return hx
+
+
+def full_range_model(routes: RouteMap, route: torch.Tensor, segments: tuple[torch.Tensor, ...], mounts,
+                     rays_per_beam: int) -> Callable[[torch.Tensor], torch.Tensor]:
+    """`shared.estimation.hx_ranges` on sigma points against every candidate segment [E, N, M] (exact, slower)."""
+    r = route.unsqueeze(-1)
+    segs = tuple(s.unsqueeze(-2) for s in segments)
+
+    def hx(pts: torch.Tensor) -> torch.Tensor:
+        pts_g = torch.cat([(pts[..., 0] + routes.offset[r]).unsqueeze(-1), pts[..., 1:]], dim=-1)
+        return estimation.hx_ranges(pts_g, routes.arrays, segs, mounts, rays_per_beam)
 
     return hx
 

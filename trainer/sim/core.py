@@ -227,7 +227,7 @@ def build_context(z: torch.Tensor, route: torch.Tensor, routes: RouteMap, table:
     valid = ~torch.eye(n, dtype=torch.bool, device=z.device)
     lane_s, lane = routes.lane_s(z[..., 0], route), routes.lane[route]
     leader, present, _ = leaders(lane_s, lane, others_view(lane_s), others_view(lane), valid, routes)
-    near, near_dist = nearest(x, y, k_near)
+    near, near_dist = nearest(x, y, min(k_near, n - 1))
     own, partner, p_present, p_dist = conflicts(z[..., 0], route, others_view(z[..., 0]), others_view(route),
                                                 valid, table, routes, zone_m)
     return Context(leader, present, near, near_dist, own, partner, p_present, p_dist)

@@ -17,6 +17,7 @@ and each coalition selects per agent, so the cost is two dynamics steps plus C r
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -26,7 +27,7 @@ from marlcc.shared import features
 from marlcc.shared.estimation import NOISE
 from marlcc.shared.model import Randomization, randomize
 from marlcc.shared.observation import LAYOUT
-from marlcc.shared.sensors import ULTRASONIC_MAX_M
+from marlcc.shared.sensors import ULTRASONIC_MAX_M, box_edges
 from marlcc.trainer.env_api import Observation, StepResult
 from marlcc.trainer.scenarios import registry
 from marlcc.trainer.scenarios.base import Scenario
@@ -85,7 +86,12 @@ class SimConfig:
     """None: RewardWeights with the scenario's spacing mode."""
     terminate_on_collision: bool = True
     k_near: int = 4
-    """Near cars checked for contact and cast against by the range finders."""
+    """Near cars checked for contact."""
+    exact_range_model: bool = False
+    """Filter range updates with hx_ranges against every candidate (exact, ~10x the cost) instead of
+    the data-associated model (`belief_filter.associate`)."""
+    compile: bool = False
+    """torch.compile the ray casts (truth and the filter's data association); eager if compiling fails."""
     seed: int = 0
     device: str = "cpu"
 
@@ -178,6 +184,8 @@ class FleetEnv:
         self.range_period = max(1, int(round(1.0 / (cfg.sensors.range_rate_hz * sc.dt_s))))
         self.depth = self.comm.depth(sc.dt_s)
         self.range_var = (NOISE.range_std_m ** 2)
+        self._true_ranges = _maybe_compiled(true_ranges, cfg.compile)
+        self._associate = _maybe_compiled(bf.associate, cfg.compile)
         self.tick = 0
         self.reset(cfg.seed)
 
@@ -386,7 +394,7 @@ class FleetEnv:
         if range_due:
             x, y, heading = self.routes.pose(st.z, st.route)
             near, _ = nearest(x, y, min(cfg.sensors.near_cars, n - 1))
-            clean = true_ranges(x, y, heading, self.wall_index.candidates(st.z[..., 0], st.route), near,
+            clean = self._true_ranges(x, y, heading, self.wall_index.candidates(st.z[..., 0], st.route), near,
                                 self.params.length_m, self.params.width_m, self.mounts, cfg.sensors.rays_per_beam)
             dropped = torch.rand(clean.shape, generator=self.gen, **f32) < cfg.sensors.range_dropout
             noise = torch.randn(clean.shape, generator=self.gen, **f32) * st.noise_scale.unsqueeze(-1)
@@ -414,23 +422,47 @@ class FleetEnv:
                          lap, gate=False)
         if range_due:
             walls = self.wall_index.candidates(b.mean[..., 0], st.route)
-            hx = bf.range_model(self.routes, st.route, walls, self.mounts)
+            segs = walls
+            if self.config.sensors.near_cars > 0:
+                cars = self._known_car_edges(b.mean, st.route, view)
+                segs = tuple(torch.cat([w, c], dim=-1) for w, c in zip(walls, cars, strict=True))
+            rays = self.config.sensors.rays_per_beam
+            if self.config.exact_range_model:
+                hx = bf.full_range_model(self.routes, st.route, segs, self.mounts, rays)
+            else:
+                assoc, hit = self._associate(b.mean, self.routes, st.route, segs, self.mounts, rays)
+                hx = bf.range_model(self.routes, st.route, assoc, hit, self.mounts, rays)
             valid = st.ranges < ULTRASONIC_MAX_M
             rvar = torch.full_like(st.ranges, self.range_var)
             b, used = bf.update(b, st.ranges, hx, rvar, valid, lap, gate=True)
-            st.wall_front = hx(b.mean.unsqueeze(-2)).squeeze(-2)[..., observe.FRONT]
+            front_mount = (self.mounts[observe.FRONT],)
+            wall_assoc, wall_hit = self._associate(b.mean, self.routes, st.route, walls, front_mount, rays)
+            walls_only = bf.range_model(self.routes, st.route, wall_assoc, wall_hit, front_mount, rays)
+            st.wall_front = walls_only(b.mean.unsqueeze(-2))[..., 0, 0]
             lane_s = self.routes.lane_s(b.mean[..., 0], st.route)
             lead, present, centre = leaders(lane_s, self.routes.lane[st.route],
                                             self.routes.lane_s(view.mean[..., 0], view.route),
                                             self.routes.lane[view.route], view.valid, self.routes)
             ahead_s = b.mean[..., 0] + centre
             lead_var = view.var[..., 0].gather(-1, lead.unsqueeze(-1))
-            front_ok = valid[..., observe.FRONT:observe.FRONT + 1] & ~used[..., observe.FRONT:observe.FRONT + 1]
-            gap_valid = front_ok & present.unsqueeze(-1)
-            b, _ = bf.update(b, st.ranges[..., observe.FRONT:observe.FRONT + 1],
-                             bf.gap_model(ahead_s, sc.vehicle.length_m, lap),
+            front = slice(observe.FRONT, observe.FRONT + 1)
+            gap_valid = valid[..., front] & ~used[..., front] & present.unsqueeze(-1)
+            b, _ = bf.update(b, st.ranges[..., front], bf.gap_model(ahead_s, sc.vehicle.length_m, lap),
                              NOISE.gap_std_m ** 2 + lead_var, gap_valid, lap, gate=True)
         st.mean, st.cov = b.mean, b.cov
+
+    def _known_car_edges(self, mean: torch.Tensor, route: torch.Tensor, view: observe.View):
+        """Footprint edges [E, N, 4K] of the K nearest cars known from messages (far away where none)."""
+        k = min(self.config.sensors.near_cars, self.num_agents - 1)
+        x, y, _ = self.routes.pose(mean, route)
+        ox, oy, oh = self.routes.pose(view.mean, view.route)
+        dist = torch.where(view.valid, (ox - x.unsqueeze(-1)) ** 2 + (oy - y.unsqueeze(-1)) ** 2,
+                           torch.full_like(ox, BIG_M))
+        d, idx = torch.topk(dist, k, dim=-1, largest=False)
+        far = d >= BIG_M
+        ox, oy, oh = (torch.where(far, torch.full_like(d, 1.0e4), t.gather(-1, idx)) for t in (ox, oy, oh))
+        edges = box_edges(ox, oy, oh, self.nominal.length_m, self.nominal.width_m)
+        return tuple(c.reshape(*c.shape[:-2], -1) for c in edges)
 
     def _dead_reckon(self, imu: torch.Tensor) -> None:
         """Without belief: speed integrated from the accelerometer, yaw rate from the gyro, offset from side ranges."""
@@ -499,6 +531,26 @@ class FleetEnv:
             "mean_speed": self.state.z[..., 3].mean(-1),
             "spacing_error": spacing.sum(-1) / present.float().sum(-1).clamp(min=1.0),
         }
+
+
+def _maybe_compiled(fn, enabled: bool):
+    """fn compiled with torch.compile (static shapes), falling back to eager on the first failure."""
+    if not enabled:
+        return fn
+    compiled = torch.compile(fn, dynamic=False)
+    state = {"fn": compiled}
+
+    def call(*args, **kwargs):
+        try:
+            return state["fn"](*args, **kwargs)
+        except Exception as err:  # noqa: BLE001  (a missing compiler must not stop training)
+            if state["fn"] is fn:
+                raise
+            warnings.warn(f"torch.compile failed for {fn.__name__} ({err}); running it eagerly", stacklevel=2)
+            state["fn"] = fn
+            return fn(*args, **kwargs)
+
+    return call
 
 
 def _repeat_params(params, times: int):

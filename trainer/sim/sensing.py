@@ -12,7 +12,7 @@ gyro bias.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -56,11 +56,38 @@ def mounts_for(params: VehicleParams) -> tuple[sensors.Mount, ...]:
     return sensors.toy_mounts(float(params.length_m), float(params.width_m))
 
 
+def coarse_track(track: Track, max_sagitta_m: float = 0.005) -> Track:
+    """The track with its wall polylines as coarse as `max_sagitta_m` chord error allows on its tightest wall.
+
+    Fewer segments make every ray cast cheaper; 5 mm is half the ultrasonic noise.
+    """
+    curv = [abs(seg.curvature_per_m) for seg in track.segments if abs(seg.curvature_per_m) > 1e-12]
+    if not curv:
+        return replace(track, wall_step_m=max(track.wall_step_m, 0.25 * track.length_m))
+    tightest = min(1.0 / k for k in curv) - track.half_width_m
+    return replace(track, wall_step_m=max(track.wall_step_m, math.sqrt(8.0 * tightest * max_sagitta_m)))
+
+
+def merge_collinear(walls: np.ndarray, tol: float = 1e-6) -> np.ndarray:
+    """Join consecutive wall segments that continue each other in the same direction (straights)."""
+    out = [walls[0].copy()]
+    for seg in walls[1:]:
+        last = out[-1]
+        d1, d2 = last[2:] - last[:2], seg[2:] - seg[:2]
+        touching = np.allclose(last[2:], seg[:2], atol=1e-9)
+        cross = d1[0] * d2[1] - d1[1] * d2[0]
+        if touching and abs(cross) <= tol * np.linalg.norm(d1) * np.linalg.norm(d2) and d1 @ d2 > 0:
+            last[2:] = seg[2:]
+        else:
+            out.append(seg.copy())
+    return np.array(out)
+
+
 def scenario_walls(scenario: Scenario) -> np.ndarray:
-    """[M, 4] walls of all routes, without pieces that lie inside another route's lane (crossings, merges)."""
+    """[M, 4] walls of all routes (coarsened, straights merged), without pieces inside another route's lane."""
     pieces = []
     for i, track in enumerate(scenario.routes):
-        walls = track.walls
+        walls = coarse_track(track).walls
         mid = 0.5 * (walls[:, :2] + walls[:, 2:])
         keep = np.ones(len(walls), dtype=bool)
         for j, other in enumerate(scenario.routes):
@@ -68,7 +95,11 @@ def scenario_walls(scenario: Scenario) -> np.ndarray:
                 _, centre = other.centreline(0.25 * other.half_width_m)
                 dist = np.min(np.linalg.norm(mid[:, None, :] - centre[None, :, :], axis=-1), axis=1)
                 keep &= dist > 0.9 * other.half_width_m
-        pieces.append(walls[keep])
+        # Merge only runs of kept neighbours: a removed piece breaks the polyline.
+        kept = np.nonzero(keep)[0]
+        for run in np.split(kept, np.nonzero(np.diff(kept) > 1)[0] + 1):
+            if len(run):
+                pieces.append(merge_collinear(walls[run]))
     return np.vstack(pieces)
 
 

@@ -164,3 +164,20 @@ def test_probe_prints_parsed_readings(tmp_path):
         dev.close()
     assert proc.returncode == 0
     assert "range  1234 mm" in out and "range   567 mm" in out and "frames 2" in out
+
+
+def test_a_busy_zenoh_endpoint_is_one_clear_error(tmp_path):
+    import zenoh
+
+    from marlcc.vehicle.peers import zenoh_config
+
+    holder = zenoh.open(zenoh_config(["tcp/127.0.0.1:27503"], [], False))
+    world = LoopbackWorld([0.5])
+    try:
+        cfg = world.config(world.cars[0], zenoh={"listen": ["tcp/127.0.0.1:27503"]}, record={"enabled": False})
+        res = cli("--config", str(write_config(cfg, tmp_path / "car.toml")), "--duration", "1")
+        assert res.returncode == 2 and "cannot start" in res.stderr and "27503" in res.stderr
+        assert "Traceback" not in res.stderr
+    finally:
+        world.close()
+        holder.close()

@@ -121,7 +121,13 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
-    runtime.open()
+    try:
+        runtime.open()
+    except Exception as exc:  # zenoh raises its own error type for a busy or bad endpoint
+        runtime.close()
+        print(f"marlcc-vehicle: cannot start: {exc} (zenoh listen {cfg.zenoh.listen}, connect {cfg.zenoh.connect})",
+              file=sys.stderr)
+        return 2
     log_path = runtime.recorder.path if runtime.recorder else "off"
     logging.getLogger("marlcc.vehicle").info("car %d: %s at %.0f Hz, log %s", cfg.car.id, cfg.policy.controller,
                                              cfg.loop.rate_hz, log_path)

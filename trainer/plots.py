@@ -78,6 +78,9 @@ def plot_curves(csv_paths: Iterable[pathlib.Path], out: pathlib.Path, metric: st
     fig, axes = plt.subplots(1, len(scenarios), figsize=(6 * len(scenarios), 4), squeeze=False)
     for ax, scenario in zip(axes[0], scenarios, strict=True):
         for label in sorted(lbl for lbl in groups if lbl.split()[0] == scenario):
+            if not any(c[0].size for c in groups[label]):
+                ax.plot([], [], label=f"{label.split(' ', 1)[1]}: no finished episode yet")
+                continue
             grid, mean, half = mean_band(groups[label])
             line = ax.plot(grid, mean, label=f"{label.split(' ', 1)[1]} (n={len(groups[label])})")[0]
             ax.fill_between(grid, mean - half, mean + half, color=line.get_color(), alpha=0.2)

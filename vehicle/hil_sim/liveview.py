@@ -1,9 +1,9 @@
 """The live terminal view of a fleet run: one row per car, refreshed twice a second.
 
 Speed, gap and lane offset come from the world's ground truth (the launcher owns it); belief error
-compares the car's latest published belief with the truth at its stamp; peers heard and loop lag come
-from the car's status topic. `render` is pure; `LiveView` decides how to print (redraw in place on a
-terminal, a line every few seconds in a log).
+compares the car's latest published belief with the truth at its stamp (the truth log's wall clock);
+peers heard and loop lag come from the car's status topic. `render` is pure; `LiveView` decides how
+to print (redraw in place on a terminal, a block every few seconds in a log).
 """
 
 from __future__ import annotations
@@ -67,9 +67,13 @@ def collect(fleet: Fleet) -> list[CarView]:
     rows = []
     for car, rec in enumerate(fleet.records):
         err = None
-        if rec.beliefs:
-            mean = rec.beliefs[-1][2]
-            e = metrics.belief_error(mean, np.array([s[car], d[car], 0.0, 0.0, 0.0]), track.length_m)
+        if rec.beliefs and world.truth.size:
+            _, stamp, mean, _, _ = rec.beliefs[-1]
+            wall_t = world.truth.wall_t
+            at = min(int(np.searchsorted(wall_t, stamp)), wall_t.size - 1)  # the truth when the belief was stamped
+            xt = world.truth.x[at, car]
+            st, dt, _ = track.to_track(xt[0], xt[1], xt[2])
+            e = metrics.belief_error(mean, np.array([st[0], dt[0], 0.0, 0.0, 0.0]), track.length_m)
             err = 100.0 * float(np.hypot(e[0], e[1]))
         heard = status_value(rec.status, "peers.heard")
         peers = sum(bool(h.get("alive")) for h in heard) if isinstance(heard, list) else None

@@ -96,6 +96,13 @@ def beam_origins(x: Any, y: Any, heading: Any, mounts: tuple[Mount, ...] = MOUNT
     return ox, oy, ang
 
 
+def ray_offsets(rays_per_beam: int) -> list[float]:
+    """Angular offsets of the rays a beam is cast as: evenly across its cone, edges included."""
+    if rays_per_beam == 1:
+        return [0.0]
+    return [ULTRASONIC_BEAM_HALF_ANGLE_RAD * (2.0 * i / (rays_per_beam - 1) - 1.0) for i in range(rays_per_beam)]
+
+
 def cast_ranges(ox: Any, oy: Any, angle: Any, segments: tuple[Any, Any, Any, Any], rays_per_beam: int = 3) -> Any:
     """Nearest hit of each beam [..., B] against segments (x1, y1, x2, y2), each of shape [..., M] or [M].
 
@@ -104,11 +111,8 @@ def cast_ranges(ox: Any, oy: Any, angle: Any, segments: tuple[Any, Any, Any, Any
     """
     xp = ops_for(ox)
     x1, y1, x2, y2 = (seg[..., None, :] for seg in segments)  # [..., 1, M] against beams [..., B, 1]
-    offsets = [0.0] if rays_per_beam == 1 else [
-        ULTRASONIC_BEAM_HALF_ANGLE_RAD * (2.0 * i / (rays_per_beam - 1) - 1.0) for i in range(rays_per_beam)
-    ]
     best = None
-    for off in offsets:
+    for off in ray_offsets(rays_per_beam):
         a = angle + off
         dist = ray_segment_distance(ox[..., None], oy[..., None], xp.cos(a)[..., None], xp.sin(a)[..., None],
                                     x1, y1, x2, y2, ULTRASONIC_MAX_M)

@@ -118,6 +118,22 @@ def test_fleet_imu_garbage_brings_a_controlled_stop(tmp_path):
     assert speed[t > 11.0].max() > 0.3  # and on its way again after it
 
 
+def test_fleet_link_loss_and_delay_act_in_the_runtimes_receive_path(tmp_path):
+    """The lossy_links scenario reaches each runtime as [peers] inject_*; its status counts the injected drops."""
+    run_dir = tmp_path / "run"
+    cmd = [str(HIL), "fleet", "--cars", "3", "--duration", "15", "--no-live", "--no-record", "--controller", "cacc",
+           "--faults", str(SCENARIO.parent / "lossy_links.toml"), "--run-dir", str(run_dir),
+           "--report", str(tmp_path / "r.json")]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert proc.returncode in (0, 3), proc.stdout + proc.stderr  # every car answered to the end
+    report = json.loads((tmp_path / "r.json").read_text())
+    for car, c in report["cars"].items():
+        assert "inject_loss = 0.1" in (run_dir / f"car{car}.toml").read_text()
+        lost = (c["messages"]["dropped_by_reason"] or {}).get("injected_loss", 0)
+        total = lost + c["messages"]["received"]
+        assert 0.05 < lost / total < 0.15, (car, c["messages"])
+
+
 def start_small_fleet(tmp_path: pathlib.Path) -> tuple[subprocess.Popen, pathlib.Path]:
     """A two-car fleet with a long duration; returns once both runtimes run and the launcher is driving."""
     run_dir = tmp_path / "run"

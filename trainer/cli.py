@@ -7,8 +7,9 @@
     marlcc-train export --checkpoint runs/testbed_marlcc_s1/checkpoint.pt --out models/testbed.onnx
 
 A run directory holds `args.json`, `progress.csv` (one row per iteration), TensorBoard events and
-`checkpoint.pt` (written every `--checkpoint-every` iterations and at the end); `train --resume`
-continues from it (networks, optimizer, counters and random streams; the envs start new episodes).
+`checkpoint.pt` (written every `--checkpoint-every` iterations, at the end, and on Ctrl-C/SIGTERM);
+`train --resume` continues from it (networks, optimizer, counters and random streams; the envs start
+new episodes; a larger `--budget` extends the run).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import inspect
 import json
 import math
 import pathlib
+import signal
 import sys
 import time
 from typing import Any, TextIO
@@ -158,6 +160,10 @@ def _csv_row(stats: dict[str, float], wall_s: float) -> dict[str, Any]:
     return row
 
 
+def _raise_interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def cmd_train(ns: argparse.Namespace, out: TextIO = sys.stderr) -> int:
     import torch
 
@@ -194,7 +200,14 @@ def cmd_train(ns: argparse.Namespace, out: TextIO = sys.stderr) -> int:
 
         writer = SummaryWriter(str(run_dir / "tb"))
     csv_path = run_dir / "progress.csv"
-    new_csv = not csv_path.exists() or not ns.resume
+    new_csv = not csv_path.exists() or ckpt is None
+    if not new_csv:  # rows logged after the checkpoint are redone: drop them
+        with csv_path.open(newline="") as fh:
+            kept = [r for r in csv.DictReader(fh) if int(r["iteration"]) <= learner.iteration]
+        with csv_path.open("w", newline="") as fh:
+            log = csv.DictWriter(fh, fieldnames=CSV_FIELDS)
+            log.writeheader()
+            log.writerows(kept)
     start = time.monotonic()
 
     def save() -> None:
@@ -207,8 +220,14 @@ def cmd_train(ns: argparse.Namespace, out: TextIO = sys.stderr) -> int:
         log = csv.DictWriter(fh, fieldnames=CSV_FIELDS)
         if new_csv:
             log.writeheader()
+        signal.signal(signal.SIGTERM, _raise_interrupt)
         while not learner.done:
-            stats = learner.iterate()
+            try:
+                stats = learner.iterate()
+            except KeyboardInterrupt:
+                print(f"\ninterrupted at iteration {learner.iteration}; checkpoint written, --resume continues",
+                      file=out)
+                break
             wall = wall_offset + time.monotonic() - start
             log.writerow(_csv_row(stats, wall))
             fh.flush()

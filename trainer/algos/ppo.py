@@ -59,6 +59,8 @@ class Args:
     """discount factor"""
     gae_lambda: float = 0.95
     """GAE lambda"""
+    continuing: bool = True
+    """bootstrap through episode ends into the reset state (one continuing task): ending early pays nothing"""
     num_minibatches: int = 4
     """minibatches per epoch (over all learning agents' samples)"""
     update_epochs: int = 4
@@ -338,7 +340,10 @@ class Learner:
             buf["actions"].append(action)
             buf["logprobs"].append(dist.log_prob(action).sum(-1))
             buf["rewards"].append(reward.float())
-            buf["dones"].append(result.done.float())
+            # continuing: an episode end is a reset inside one task, so a collision costs its penalty plus
+            # the restart instead of ending a stream of negative rewards (which would make crashing pay)
+            buf["dones"].append(torch.zeros_like(result.done, dtype=torch.float) if a.continuing
+                                else result.done.float())
             buf["values"].append(self.agent.value(state, obs))
             buf["mask"].append(mask)
             self._track_episodes(result)

@@ -10,8 +10,11 @@ Definitions:
 - gap: bumper-to-bumper distance along the path to the nearest car ahead, `ds - length`.
 - time headway: gap / speed where speed > `min_speed`.
 - spacing error: gap - (standstill + headway * speed), the constant time-gap policy of the CACC baseline.
+- following: gap below 3 desired gaps (beyond it a car is cruising, not following; the reward's follow range).
 - string stability gain: for each follower in platoon order, ||e_follower||_2 / ||e_predecessor||_2 of
-  the spacing error over the run; the platoon is string stable when the largest gain is <= 1.
+  the spacing error over the run; the platoon is string stable when the largest gain is <= 1. On a closed
+  path the platoon starts at `platoon_leader` (the car with the largest mean gap) and the errors are
+  taken where the cars follow.
 - lane deviation: |d|, mean and max.
 - crossing conflict: two cars inside the zone of one conflict point at once, one on each pass; counted
   per onset.
@@ -22,6 +25,7 @@ Definitions:
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 
 import numpy as np
@@ -63,10 +67,22 @@ def spacing_error(gap: np.ndarray, speed: np.ndarray, standstill_m: float, headw
     return np.asarray(gap) - (standstill_m + headway_s * np.asarray(speed))
 
 
+def following(gap: np.ndarray, speed: np.ndarray, standstill_m: float, headway_s: float,
+              factor: float = 3.0) -> np.ndarray:
+    """True where a car is following the one ahead: gap below `factor` desired gaps (the reward's follow range)."""
+    return np.asarray(gap) < factor * (standstill_m + headway_s * np.asarray(speed))
+
+
+def platoon_leader(gap: np.ndarray) -> int:
+    """On a closed path, the car with the largest mean gap ahead: the one that follows nobody."""
+    return int(np.nanargmax(np.nanmean(np.asarray(gap, dtype=np.float64), axis=0)))
+
+
 def rms(x: np.ndarray, axis: int | tuple[int, ...] | None = None) -> np.ndarray | float:
     """Root mean square ignoring NaN."""
     x = np.asarray(x, dtype=np.float64)
-    with np.errstate(invalid="ignore"):
+    with warnings.catch_warnings():  # an all-NaN slice is NaN, not a warning
+        warnings.simplefilter("ignore", RuntimeWarning)
         return np.sqrt(np.nanmean(x * x, axis=axis))
 
 

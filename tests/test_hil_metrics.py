@@ -75,3 +75,11 @@ def test_live_view_renders_one_row_per_car_with_missing_values():
     assert text[2].split()[:4] == ["0", "0.81", "2.50", "+1.2"] and text[2].endswith("ok")
     assert text[3].endswith("CONTACT") and text[3].count(" - ") >= 2
     assert "starting up" in render(rows, -1.0, 60, 0)
+
+
+def test_following_mask_and_platoon_leader():
+    gap = np.array([[0.5, 0.6, 8.0], [0.55, 0.5, 7.9]])
+    v = np.full_like(gap, 0.8)
+    assert M.following(gap, v, 0.3, 0.6).tolist() == [[True, True, False], [True, True, False]]
+    assert M.platoon_leader(gap) == 2
+    assert M.platoon_order(np.array([1.0, 2.0, 3.0]), LAP, leader=2).tolist() == [2, 1, 0]

@@ -145,8 +145,11 @@ def build_report(result: FleetResult) -> dict[str, Any]:
         gap, _ = metrics.gaps_ahead(s, lap, length)
         headway = metrics.time_headway(gap, v)
         err = metrics.spacing_error(gap, v, cacc.standstill_m, cacc.headway_s)
-        order = metrics.platoon_order(s[0], lap)
-        gains = metrics.string_stability_gains(err, order)
+        follow = metrics.following(gap, v, cacc.standstill_m, cacc.headway_s)
+        err_following = np.where(follow, err, np.nan)
+        leader = metrics.platoon_leader(gap)
+        order = metrics.platoon_order(s[0], lap, leader)
+        gains = metrics.string_stability_gains(err_following, order)
         zone = 0.5 * (track.lane_width_m + length)
         safety.update({
             "min_gap_m": _r(float(np.nanmin(gap))),
@@ -158,7 +161,10 @@ def build_report(result: FleetResult) -> dict[str, Any]:
             "time_headway_s": {k: _r(v_) for k, v_ in metrics.summarize(headway).items()},
             "gap_m": {k: _r(v_) for k, v_ in metrics.summarize(gap).items()},
             "spacing_error_rms_m": _r(float(metrics.rms(err))),
+            "spacing_error_rms_following_m": _r(float(metrics.rms(err_following))),
+            "following_fraction": _r(float(np.mean(follow)), 3),
             "string_stability": {
+                "leader": leader,
                 "order": [int(i) for i in order],
                 "gains": [_r(float(g), 3) for g in gains],
                 "max_gain": _r(float(np.nanmax(gains)) if np.any(np.isfinite(gains)) else None, 3),
@@ -167,7 +173,8 @@ def build_report(result: FleetResult) -> dict[str, Any]:
         }
         for i in range(n):
             per_car[i].update({"min_gap_m": _r(float(np.nanmin(gap[:, i]))),
-                               "spacing_error_rms_m": _r(float(metrics.rms(err[:, i])))})
+                               "spacing_error_rms_m": _r(float(metrics.rms(err[:, i]))),
+                               "spacing_error_rms_following_m": _r(float(metrics.rms(err_following[:, i])))})
     report["safety"] = safety
     if t.size:
         mean_dev, max_dev = metrics.lane_deviation(d)
@@ -251,7 +258,8 @@ def summary_table(report: dict[str, Any]) -> str:
         ("min gap", f"{safety.get('min_gap_m')} m"),
         ("time headway median / min", f"{platoon.get('time_headway_s', {}).get('median')} / "
                                       f"{platoon.get('time_headway_s', {}).get('min')} s"),
-        ("spacing error RMS", f"{platoon.get('spacing_error_rms_m')} m"),
+        ("spacing error RMS (all / following)", f"{platoon.get('spacing_error_rms_m')} / "
+                                                f"{platoon.get('spacing_error_rms_following_m')} m"),
         ("string stability max gain", f"{platoon.get('string_stability', {}).get('max_gain')}"),
         ("lane deviation mean / max", f"{lane.get('deviation_mean_cm')} / {lane.get('deviation_max_cm')} cm"),
         ("crossing conflicts", f"{safety.get('crossing_conflicts')}"),

@@ -7,6 +7,16 @@ from marlcc.trainer.sim.comms import CommConfig
 from marlcc.trainer.sim.env import FleetEnv, SimConfig
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Small tensors: one intra-op thread is many times faster on a busy 2-core machine."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+
 @pytest.mark.parametrize("loss", [0.0, 0.05, 0.3])
 def test_link_delay_and_loss_statistics_match_the_config(loss):
     cfg = CommConfig(loss=loss)

@@ -37,6 +37,10 @@ def yield_gap(conflict_dist: torch.Tensor, speed: torch.Tensor, other_dist: torc
 class ControllerConfig:
     standstill_m: float
     time_headway_s: float = 0.6
+    kp: float = 0.6
+    """CACC gain on the spacing error (1/s^2)."""
+    kd: float = 1.8
+    """CACC gain on the relative speed (1/s)."""
     fcfs: bool = True
     clearance_s: float = 1.0
     """FCFS: two arrivals closer than this are resolved in favour of the nearer car."""
@@ -70,7 +74,7 @@ def cacc_actions(obs: torch.Tensor, cfg: ControllerConfig, lateral: torch.Tensor
     """[..., 2] virtual controls: CACC on the car ahead (cruise to the target speed without one)."""
     speed, gap, closing, present = _leader_terms(obs, cfg)
     target = decode(obs, "target_speed")
-    follow = features.cacc_accel(gap, speed, closing, cfg.standstill_m, cfg.time_headway_s)
+    follow = features.cacc_accel(gap, speed, closing, cfg.standstill_m, cfg.time_headway_s, cfg.kp, cfg.kd)
     cruise = features.cruise_accel(speed, target)
     along = torch.where(present & (gap < MAX_SENSED_RANGE_M * 2.0), torch.minimum(follow, cruise), cruise)
     along = along.clamp(-cfg.max_accel_mps2, cfg.max_accel_mps2)

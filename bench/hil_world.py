@@ -2,15 +2,16 @@
 
     .venv/bin/python bench/hil_world.py [--cars 1 5 10] [--seconds 5] [--json out/bench_hil_world.json]
 
-For each fleet size it plays `--seconds` of emulated time without runtimes (ptys opened, nothing read,
-so the unread-backlog flush is exercised as well) and reports the CPU time each part takes and the
-share of one core the whole world needs at 200 Hz. The fleet run itself reports the launcher's CPU.
+For each fleet size it plays `--seconds` of emulated time without runtimes (the bench drains every
+pty's reader side each step, untimed, as a runtime would) and reports the CPU time each part takes and
+the share of one core the whole world needs at 200 Hz. The fleet run itself reports the launcher's CPU.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -29,6 +30,8 @@ def bench(cars: int, seconds: float, rate_hz: float = 200.0) -> dict:
     imus = [ImuEmulator(world, c, F.Injector([], "imu", 9, rng)) for c in range(cars)]
     uss = [UltrasonicEmulator(world, c, {m: F.Injector([], f"ultrasonic.{m}", 1, rng) for m in sensors.MOUNT_NAMES},
                               phase_s=c / (cars * 10.0)) for c in range(cars)]
+    ports = [p for d in (*imus, *uss) for p in (d.ports.values() if isinstance(d, UltrasonicEmulator) else [d.port])]
+    readers = [os.open(p.path, os.O_RDONLY | os.O_NOCTTY | os.O_NONBLOCK) for p in ports]
     dt = 1.0 / rate_hz
     spent = {"step": 0.0, "imu": 0.0, "ultrasonic": 0.0}
     steps = int(seconds * rate_hz)
@@ -45,12 +48,18 @@ def bench(cars: int, seconds: float, rate_hz: float = 200.0) -> dict:
         for d in uss:
             d.poll(now)
         t3 = time.perf_counter()
+        for fd in readers:
+            try:
+                os.read(fd, 4096)
+            except BlockingIOError:
+                pass
         spent["step"] += t1 - t0
         spent["imu"] += t2 - t1
         spent["ultrasonic"] += t3 - t2
-    for d in (*imus, *uss):
-        for p in (d.ports.values() if isinstance(d, UltrasonicEmulator) else [d.port]):
-            p.close()
+    for fd in readers:
+        os.close(fd)
+    for p in ports:
+        p.close()
     row = {"cars": cars, "emulated_s": seconds}
     row.update({f"{k}_us_per_step": 1e6 * v / steps for k, v in spent.items()})
     row["core_share_percent"] = 100.0 * sum(spent.values()) / seconds

@@ -61,9 +61,9 @@ def _add_args_options(parser: argparse.ArgumentParser) -> None:
                                 help="extra scenario keyword, e.g. --env packet_loss=0.1 (repeatable)")
         elif isinstance(default, bool):
             parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=default, help=help_)
-        elif f.name == "target_kl" or f.name == "num_agents":
-            parser.add_argument(flag, dest=f.name, type=float if f.name == "target_kl" else int, default=default,
-                                help=help_)
+        elif default is None:  # optional fields: their annotation names the type
+            kind = {"target_kl": float, "num_agents": int, "pretrain_controller": str}[f.name]
+            parser.add_argument(flag, dest=f.name, type=kind, default=None, help=help_)
         else:
             kind = type(default)
             parser.add_argument(flag, dest=f.name, type=(lambda s: int(float(s))) if kind is int else kind,
@@ -102,6 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--checkpoint-every", type=int, default=10, help="iterations between checkpoints")
     train.add_argument("--max-minutes", type=float, default=None,
                        help="stop (with a checkpoint) after this wall time; --resume continues")
+    train.add_argument("--keep-checkpoints", action="store_true",
+                       help="also keep every checkpoint as checkpoint_it<N>.pt (to evaluate earlier policies)")
     train.add_argument("--no-tensorboard", action="store_true", help="CSV log only")
     train.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -215,6 +217,8 @@ def cmd_train(ns: argparse.Namespace, out: TextIO = sys.stderr) -> int:
         state["wall_s"] = wall_offset + time.monotonic() - start
         torch.save(state, ckpt_path.with_suffix(".tmp"))
         ckpt_path.with_suffix(".tmp").replace(ckpt_path)
+        if ns.keep_checkpoints:
+            torch.save(state, run_dir / f"checkpoint_it{learner.iteration}.pt")
 
     with csv_path.open("w" if new_csv else "a", newline="") as fh:
         log = csv.DictWriter(fh, fieldnames=CSV_FIELDS)

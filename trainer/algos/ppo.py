@@ -79,6 +79,14 @@ class Args:
     """stop the epochs of an iteration early above this approximate KL (None: never)"""
     init_log_std: float = -0.5
     """initial log standard deviation of the Gaussian policy (in [-1, 1] action units)"""
+    pretrain_controller: str | None = None
+    """imitate this classical controller (cacc) before PPO, a safe starting policy (None: start from scratch)"""
+    pretrain_steps: int = 400
+    """vector steps per imitation round (they count in the budget)"""
+    pretrain_rounds: int = 3
+    """DAgger rounds of the imitation (round 0 drives with the controller, later rounds with the actor)"""
+    pretrain_epochs: int = 10
+    """passes of the imitation regression over the aggregated samples, per round"""
     shapley_method: str = "auto"
     """auto, exact, mc or factorised (marlcc only)"""
     shapley_samples: int = 100
@@ -102,6 +110,8 @@ class Args:
         if self.no_shapley and self.algorithm != "marlcc":
             raise ValueError(f"--no-shapley is an ablation of marlcc, not of {self.algorithm}")
         shapley.resolve_method(self.shapley_method, 1)
+        if self.pretrain_controller not in (None, "cacc", "idm"):
+            raise ValueError(f"pretrain_controller {self.pretrain_controller!r}: choose cacc, idm or None")
         for name in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "total_env_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -115,7 +125,9 @@ class Args:
 
     @property
     def num_iterations(self) -> int:
-        return self.total_env_steps // self.frames_per_iteration
+        """PPO iterations in the budget, after the imitation frames (if any)."""
+        imitation = self.pretrain_rounds * self.pretrain_steps * self.num_envs if self.pretrain_controller else 0
+        return max(1, (self.total_env_steps - imitation) // self.frames_per_iteration)
 
     @property
     def run_name(self) -> str:
@@ -289,6 +301,7 @@ class Learner:
         self._running_return = torch.zeros(e.num_envs, device=self.device)
         self._next = e.reset(seed=args.seed)
         self._credit_seconds = 0.0
+        self.pretrained = False
 
     # -- the learning signal ------------------------------------------------------------------------
     def agent_rewards(self, result: StepResult, mask: torch.Tensor, credit: torch.Tensor | None) -> torch.Tensor:
@@ -422,9 +435,59 @@ class Learner:
         out["explained_variance"] = float("nan") if var_y == 0 else (1 - residual / var_y).item()
         return out
 
-    def iterate(self) -> dict[str, float]:
-        """One rollout and one PPO update; returns the iteration's statistics."""
+    @torch.no_grad()
+    def _drive_and_label(self, drive_with_actor: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(obs [B, O], the controller's actions in [-1, 1] [B, A], states [T, E, S]) over `pretrain_steps`,
+        driving with the controller or with the actor's mean (DAgger: the states the actor itself visits)."""
+        from marlcc.trainer.evaluate import controller_policy
+
+        a, e = self.args, self.env
+        expert = controller_policy(e, a.pretrain_controller)
+        scale = e.action_scale.to(self.device)
+        obs, targets, states = [], [], []
+        for _ in range(a.pretrain_steps):
+            mask = e.learning_mask.to(self.device).bool()
+            label = (expert(self._next.obs) / scale).clamp(-1.0, 1.0)
+            drive = self.agent.actor(self._next.obs).clamp(-1.0, 1.0) if drive_with_actor else label
+            obs.append(self._next.obs[mask])
+            targets.append(label[mask])
+            states.append(self._next.state)
+            self._next = e.step(torch.where(mask.unsqueeze(-1), drive, label) * scale)
+            self._track_episodes(self._next)
+            self.global_step += e.num_envs
+        return torch.cat(obs), torch.cat(targets), torch.stack(states)
+
+    def pretrain(self) -> dict[str, float]:
+        """Imitation of `pretrain_controller` by DAgger: round 0 drives with the controller, later rounds with
+        the actor; every visited observation is labelled with the controller's action and the actor's mean
+        regresses onto the aggregate. Normalizer statistics come from the first round."""
         a = self.args
+        opt = torch.optim.Adam(self.agent.actor.net.parameters(), lr=1e-3)
+        data_obs, data_tgt = [], []
+        for round_ in range(a.pretrain_rounds):
+            obs, targets, states = self._drive_and_label(drive_with_actor=round_ > 0)
+            if round_ == 0:
+                self.agent.actor.obs_norm.update(obs)
+                self.agent.critic.obs_norm.update(obs)
+                self.agent.critic.state_norm.update(states)
+            data_obs.append(obs)
+            data_tgt.append(targets)
+            all_obs, all_tgt = torch.cat(data_obs), torch.cat(data_tgt)
+            for _ in range(a.pretrain_epochs):
+                for idx in torch.randperm(all_obs.shape[0], device=self.device).split(4096):
+                    loss = ((self.agent.actor.mean(all_obs[idx]) - all_tgt[idx]) ** 2).mean()
+                    opt.zero_grad()
+                    loss.backward()
+                    opt.step()
+        with torch.no_grad():
+            mse = ((self.agent.actor.mean(all_obs) - all_tgt) ** 2).mean().item()
+        self.pretrained = True
+        return {"imitation_mse": mse, "imitation_samples": float(all_obs.shape[0])}
+
+    def iterate(self) -> dict[str, float]:
+        """One rollout and one PPO update (after the imitation phase, if any); returns the statistics."""
+        a = self.args
+        imitation = self.pretrain() if a.pretrain_controller and not self.pretrained else {}
         if a.anneal_lr:
             frac = 1.0 - self.iteration / max(1, a.num_iterations)
             self.optimizer.param_groups[0]["lr"] = frac * a.learning_rate
@@ -447,6 +510,7 @@ class Learner:
             episode_return=(sum(self.episode_returns) / len(self.episode_returns)) if self.episode_returns
             else float("nan"),
             learning_rate=self.optimizer.param_groups[0]["lr"],
+            **imitation,
         )
         for key, vals in self.episode_infos.items():
             stats[f"episode_{key}"] = sum(vals) / len(vals)
@@ -464,6 +528,7 @@ class Learner:
             "optimizer": self.optimizer.state_dict(),
             "iteration": self.iteration,
             "global_step": self.global_step,
+            "pretrained": self.pretrained,
             "torch_rng": torch.get_rng_state(),
             "generator": self.generator.get_state(),
             "dims": {"obs": self.env.obs_dim, "state": self.env.state_dim, "action": self.env.action_dim},
@@ -476,6 +541,7 @@ class Learner:
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.iteration = ckpt["iteration"]
         self.global_step = ckpt["global_step"]
+        self.pretrained = ckpt.get("pretrained", False)
         torch.set_rng_state(ckpt["torch_rng"])
         self.generator.set_state(ckpt["generator"])
 

@@ -2,10 +2,10 @@
 
 | item        | value |
 | ----------- | ----- |
-| agents      | N full-size cars (default 12) on four straight approaches (right-hand traffic, no turns); 30 % IDM humans (who yield first-come-first-served) |
+| agents      | N full-size cars (default 12), four straight approaches (no turns); 30 % IDM humans (FCFS yielding) |
 | observation | `shared.observation.LAYOUT`; the conflict features describe the crossing |
 | action      | virtual control (s'', d'') in m/s^2 (raw accel/curvature with `dgc=False`) |
-| reward      | speed tracking (10 m/s), too-close spacing, jerk, fuel, J_safe (headway, crossing proximity), collisions, progress |
+| reward      | speed tracking (5 m/s), close spacing, jerk, fuel, J_safe (headway, crossing), collisions, progress |
 | termination | any collision; otherwise the horizon (40 s). A car that leaves re-enters at its approach's start |
 
 Each route is a 2 L straight through the centre; perpendicular routes cross once (4 conflict points).
@@ -52,7 +52,7 @@ class Intersection(Scenario):
     name = "intersection"
 
     def __init__(self, num_agents: int = 12, human_fraction: float = 0.3, half_length_m: float = 60.0,
-                 target_speed_mps: float = 10.0, horizon_s: float = 40.0) -> None:
+                 target_speed_mps: float = 5.0, horizon_s: float = 40.0) -> None:
         if not 4 <= num_agents <= 20:
             raise ValueError(f"intersection: num_agents must be in 4..20, got {num_agents}")
         self.routes = _approaches(half_length_m, 3.6)

@@ -3,9 +3,9 @@
 | item        | value |
 | ----------- | ----- |
 | agents      | N full-size cars (default 10): 2/3 start on the main road, 1/3 on the ramp; 30 % IDM humans |
-| observation | `shared.observation.LAYOUT`; before the merge the queue is virtual (ordered by distance past the merge point) |
+| observation | `shared.observation.LAYOUT`; before the merge the queue is virtual (by distance past the merge) |
 | action      | virtual control (s'', d'') in m/s^2 (raw accel/curvature with `dgc=False`) |
-| reward      | speed tracking (12 m/s), too-close spacing, jerk, fuel, J_safe (headway, merge proximity), collisions, progress |
+| reward      | speed tracking (12 m/s), close spacing, jerk, fuel, J_safe (headway, merge), collisions, progress |
 | termination | any collision; otherwise the horizon (40 s). Cars that reach the end re-enter at their route's start |
 
 The ramp is a straight at 6 degrees, then an arc that ends tangent to the main road at the merge

@@ -2,10 +2,10 @@
 
 | item        | value |
 | ----------- | ----- |
-| agents      | N full-size cars (default 22 on 230 m, Sugiyama et al. 2008); agent 0 is a scripted leader with a speed dip (optional); 30 % IDM humans among the others |
+| agents      | N full-size cars (22 on 230 m, Sugiyama 2008); agent 0 a scripted leader (speed dip); 30 % IDM humans |
 | observation | `shared.observation.LAYOUT` from belief, sensors, received messages |
 | action      | virtual control (s'', d'') in m/s^2 (raw accel/curvature with `dgc=False`) |
-| reward      | two-sided spacing error to the time-headway policy, speed tracking, jerk, fuel, J_safe, collisions, progress |
+| reward      | two-sided spacing error (time headway), speed tracking, jerk, fuel, J_safe, collisions, progress |
 | termination | any collision; otherwise the horizon (60 s) |
 
 The target speed is the equilibrium of the spacing policy on the ring: gap = circumference / N - length

@@ -45,7 +45,8 @@ class ControllerConfig:
     clearance_s: float = 1.0
     """FCFS: two arrivals closer than this are resolved in favour of the nearer car."""
     stop_margin_m: float = 0.5
-    """FCFS: where a yielding car aims to stop, before the conflict point."""
+    """FCFS: where a yielding car aims to stop (its reference point), before the conflict point; the env sets
+    half a lane width plus half a car length, so the car stays out of the crossing lane."""
     max_accel_mps2: float = 3.0
 
 

@@ -199,11 +199,11 @@ def conflicts(own_s: torch.Tensor, own_route: torch.Tensor, other_s: torch.Tenso
         return big, arange, torch.zeros_like(own_s, dtype=torch.bool), big
     c_route, c_s, c_other, c_other_s = table.long()[:, 0], table[:, 1], table.long()[:, 2], table[:, 3]
     dist = routes.wrap_delta(c_s - own_s.unsqueeze(-1) + zone_m) - zone_m  # [E, N, C]
-    dist = torch.where(own_route.unsqueeze(-1) == c_route, dist, torch.full_like(dist, BIG_M))
+    dist = torch.where((own_route.unsqueeze(-1) == c_route) & (dist >= -zone_m), dist, torch.full_like(dist, BIG_M))
     own, which = dist.min(dim=-1)  # [E, N]
     cross_route, cross_s = c_other[which], c_other_s[which]
     d_other = routes.wrap_delta(cross_s.unsqueeze(-1) - other_s + zone_m) - zone_m  # [E, i, j]
-    ok = valid & (other_route == cross_route.unsqueeze(-1)) & (own < BIG_M).unsqueeze(-1)
+    ok = valid & (other_route == cross_route.unsqueeze(-1)) & (own < BIG_M).unsqueeze(-1) & (d_other >= -zone_m)
     d_other = torch.where(ok, d_other, torch.full_like(d_other, BIG_M))
     p_dist, partner = d_other.min(dim=-1)
     present = p_dist < BIG_M

@@ -90,6 +90,9 @@ class SimConfig:
     exact_range_model: bool = False
     """Filter range updates with hx_ranges against every candidate (exact, ~10x the cost) instead of
     the data-associated model (`belief_filter.associate`)."""
+    humans_broadcast: bool = True
+    """Human-driven cars carry a V2V beacon (their position is broadcast; they still drive by IDM). False: they
+    are silent and the connected cars know of them only through their range finders."""
     compile: bool = False
     """torch.compile the ray casts (truth and the filter's data association); eager if compiling fails."""
     seed: int = 0
@@ -169,13 +172,16 @@ class FleetEnv:
         self.mounts = mounts_for(sc.vehicle)
         self.walls = scenario_walls(sc)
         self.wall_index = WallIndex(sc, self.walls, self.mounts, self.device)
-        self.zone_m = sc.vehicle.length_m
+        self.zone_m = 0.5 * max(r.lane_width_m for r in sc.routes) + 0.5 * sc.vehicle.length_m
+        """A car this far past a conflict point still occupies it."""
         self.consts = RewardConsts(
             dt_s=sc.dt_s, target_speed_mps=sc.target_speed_mps, standstill_m=sc.standstill_m,
             time_headway_s=sc.time_headway_s, length_m=sc.vehicle.length_m, width_m=sc.vehicle.width_m,
             jerk_scale_mps3=sc.vehicle.max_accel_mps2 / 0.5, proximity_m=2.0 * sc.vehicle.length_m)
+        clear_m = 0.5 * max(r.lane_width_m for r in sc.routes) + 0.5 * sc.vehicle.length_m
         self.ctrl = ControllerConfig(standstill_m=sc.standstill_m, time_headway_s=sc.time_headway_s,
-                                     max_accel_mps2=sc.vehicle.max_accel_mps2)
+                                     max_accel_mps2=sc.vehicle.max_accel_mps2, stop_margin_m=clear_m,
+                                     clearance_s=1.5)
         if cfg.dgc:
             scale = [sc.vehicle.max_accel_mps2, 0.5 * sc.vehicle.max_accel_mps2]
         else:
@@ -297,10 +303,14 @@ class FleetEnv:
         both = torch.cat([u_own, u_def], dim=0)
         z2 = advance(st.z.repeat(2, 1, 1), st.route.repeat(2, 1), both, _repeat_params(self.params, 2),
                      self.routes, sc.dt_s, sc.substeps)
-        z_own, z_def = z2[: self.num_envs], z2[self.num_envs:]
-        member = coalitions.bool().unsqueeze(-1)
-        z_c = torch.where(member, z_own.unsqueeze(1), z_def.unsqueeze(1))  # [E, C, N, 5]
-        reward, _ = step_rewards(st.z, z_c, st.accel, st.route, self.ctx, self.routes, self.consts, self.weights)
+        e = self.num_envs
+        z_own, z_def = z2[:e], z2[e:]
+        member = coalitions.bool()
+        z_c = torch.where(member.unsqueeze(-1), z_own.unsqueeze(1), z_def.unsqueeze(1))  # [E, C, N, 5]
+        poses = self.routes.pose(z2, st.route.repeat(2, 1))  # world poses once per agent and action
+        pose = tuple(torch.where(member, p[:e].unsqueeze(1), p[e:].unsqueeze(1)) for p in poses)
+        reward, _ = step_rewards(st.z, z_c, st.accel, st.route, self.ctx, self.routes, self.consts, self.weights,
+                                 pose)
         return reward.mean(-1)
 
     # ---------------------------------------------------------------- internals
@@ -488,7 +498,8 @@ class FleetEnv:
         e, n, k = self.num_envs, self.num_agents, self.comm.k_hop
         f32 = {"dtype": torch.float32, "device": self.device}
         x, y, _ = self.routes.pose(st.z, st.route)
-        count = comms.hops(x, y, ~st.human, self.comm)
+        connected = torch.ones_like(st.human) if self.config.humans_broadcast else ~st.human
+        count = comms.hops(x, y, connected, self.comm)
         normal = comms.truncnorm_resample(torch.randn(e, n, n, k, generator=self.gen, **f32), self.comm)
         uniform = torch.rand(e, n, n, k, generator=self.gen, **f32)
         delay = comms.link_delays(count, normal, uniform, self.comm, st.delay_scale)

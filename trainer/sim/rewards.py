@@ -72,8 +72,12 @@ def car_contacts(x, y, heading, near_x, near_y, near_heading, length: float, wid
 
 
 def step_rewards(z_prev: torch.Tensor, z_next: torch.Tensor, accel_prev: torch.Tensor, route: torch.Tensor,
-                 ctx: Context, routes: RouteMap, c: RewardConsts, w: RewardWeights):
-    """(reward [..., N], events) for z_next [..., N, 5]; events: accel, collided [..., N] bool, components."""
+                 ctx: Context, routes: RouteMap, c: RewardConsts, w: RewardWeights,
+                 pose: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None):
+    """(reward [..., N], events) for z_next [..., N, 5]; events: accel, collided [..., N] bool, components.
+
+    `pose`: the world (x, y, heading) of z_next if the caller has it (coalitions select it per agent).
+    """
     if z_next.dim() == 4:  # coalition dimension: [E, C, N, 5]; per-env inputs broadcast over C
         z_prev, accel_prev = z_prev.unsqueeze(1), accel_prev.unsqueeze(1)
         route = route.unsqueeze(1).expand(z_next.shape[:-1])
@@ -98,7 +102,7 @@ def step_rewards(z_prev: torch.Tensor, z_next: torch.Tensor, accel_prev: torch.T
     err = err if w.two_sided_spacing else torch.clamp(err, max=0.0)
     spacing = torch.where(followed, (err / scale).clamp(-3.0, 3.0) ** 2, torch.zeros_like(err))
 
-    x, y, heading = routes.pose(z_next, route)
+    x, y, heading = routes.pose(z_next, route) if pose is None else pose
     nx, ny, nh = (gather_agents(t, ctx.near) for t in (x, y, heading))
     contact = car_contacts(x, y, heading, nx, ny, nh, c.length_m, c.width_m).any(dim=-1)
     wall = z_next[..., 1].abs() + 0.5 * c.width_m > routes.half_width[route]

@@ -115,3 +115,16 @@ def test_every_scenario_runs_with_cacc(name):
         res = env.step(controllers.cacc_actions(env._observe(), env.ctrl))
         assert torch.isfinite(res.obs).all() and torch.isfinite(res.state).all()
     assert (res.info["mean_speed"] > 0.2 * env.scenario.target_speed_mps).all()
+
+
+@pytest.mark.parametrize("changes", [{"dgc": False}, {"lane_keeping_assist": False}, {"dgc": False,
+                                                                                     "lane_keeping_assist": False}])
+def test_ablation_modes_hold_the_lane_with_default_actions(changes):
+    env = FleetEnv("testbed", SimConfig(num_envs=2, seed=4, **changes), human_fraction=0.0)
+    if not changes.get("dgc", True):
+        assert env.action_scale[1] == pytest.approx(np.tan(TOY_CAR.max_steer_rad) / TOY_CAR.wheelbase_m)
+    for _ in range(100):
+        res = env.step(env.default_actions())
+        assert torch.isfinite(res.obs).all()
+        assert res.info["wall_contacts"].sum() == 0
+    assert env.state.z[..., 1].abs().max() < 0.1  # within 10 cm of the lane centre

@@ -163,13 +163,28 @@ def associate(mean: torch.Tensor, routes: RouteMap, route: torch.Tensor, segment
     return seg, (best <= sensors.ULTRASONIC_MAX_M + 1.0).expand(*idx.shape)
 
 
+def associated_ranges(pts_g: torch.Tensor, arrays, seg: tuple[torch.Tensor, ...], miss: torch.Tensor, mounts,
+                      rays_per_beam: int) -> torch.Tensor:
+    """Ranges [..., 11, B] of sigma points (atlas coordinates) against their rays' associated segments."""
+    x, y, heading = estimation.world_pose(pts_g, arrays)
+    ox, oy, ang = sensors.beam_origins(x, y, heading, mounts)
+    a = ang.unsqueeze(-1) + torch.tensor(ray_fan(rays_per_beam), device=pts_g.device)
+    far = sensors.ULTRASONIC_MAX_M
+    dist = sensors.ray_segment_distance(ox[..., None, None], oy[..., None, None], torch.cos(a).unsqueeze(-1),
+                                        torch.sin(a).unsqueeze(-1), *seg, far)
+    dist = torch.where(miss, torch.full_like(dist, far), dist)
+    return torch.clamp(dist.amin(-1).amin(-1), sensors.ULTRASONIC_MIN_M, sensors.ULTRASONIC_MAX_M)
+
+
 def range_model(routes: RouteMap, route: torch.Tensor, assoc: tuple[torch.Tensor, ...], hit: torch.Tensor,
-                mounts, rays_per_beam: int) -> Callable[[torch.Tensor], torch.Tensor]:
+                mounts, rays_per_beam: int, ranges_fn: Callable = associated_ranges
+                ) -> Callable[[torch.Tensor], torch.Tensor]:
     """Expected ranges of sigma points [E, N, 11, 5]: each ray against its associated segments only.
 
     This is `shared.estimation.hx_ranges` restricted to the walls/cars seen at the mean (the same ray
     geometry, `shared.sensors.ray_segment_distance`, the same cone, limits and nearest-ray rule),
     which keeps the cost at a few segments per ray and sigma point instead of every candidate.
+    `ranges_fn` is `associated_ranges` or a compiled copy of it.
     """
     r = route.unsqueeze(-1)
     seg = tuple(s.unsqueeze(-4) for s in assoc)  # [E, N, 1, B, R, K]
@@ -177,11 +192,7 @@ def range_model(routes: RouteMap, route: torch.Tensor, assoc: tuple[torch.Tensor
 
     def hx(pts: torch.Tensor) -> torch.Tensor:
         pts_g = torch.cat([(pts[..., 0] + routes.offset[r]).unsqueeze(-1), pts[..., 1:]], dim=-1)
-        ox, oy, dx, dy = (v.unsqueeze(-1) for v in _beam_rays(pts_g, routes, mounts, rays_per_beam))
-        far = sensors.ULTRASONIC_MAX_M
-        dist = sensors.ray_segment_distance(ox, oy, dx, dy, *seg, far)
-        dist = torch.where(miss, torch.full_like(dist, far), dist)
-        return torch.clamp(dist.amin(-1).amin(-1), sensors.ULTRASONIC_MIN_M, sensors.ULTRASONIC_MAX_M)
+        return ranges_fn(pts_g, routes.arrays, seg, miss, mounts, rays_per_beam)
 
     return hx
 

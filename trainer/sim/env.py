@@ -192,6 +192,7 @@ class FleetEnv:
         self.range_var = (NOISE.range_std_m ** 2)
         self._true_ranges = _maybe_compiled(true_ranges, cfg.compile)
         self._associate = _maybe_compiled(bf.associate, cfg.compile)
+        self._sigma_ranges = _maybe_compiled(bf.associated_ranges, cfg.compile)
         self.tick = 0
         self.reset(cfg.seed)
 
@@ -441,7 +442,7 @@ class FleetEnv:
                 hx = bf.full_range_model(self.routes, st.route, segs, self.mounts, rays)
             else:
                 assoc, hit = self._associate(b.mean, self.routes, st.route, segs, self.mounts, rays)
-                hx = bf.range_model(self.routes, st.route, assoc, hit, self.mounts, rays)
+                hx = bf.range_model(self.routes, st.route, assoc, hit, self.mounts, rays, self._sigma_ranges)
             valid = st.ranges < ULTRASONIC_MAX_M
             rvar = torch.full_like(st.ranges, self.range_var)
             b, used = bf.update(b, st.ranges, hx, rvar, valid, lap, gate=True)

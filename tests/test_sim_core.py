@@ -128,3 +128,13 @@ def test_ablation_modes_hold_the_lane_with_default_actions(changes):
         assert torch.isfinite(res.obs).all()
         assert res.info["wall_contacts"].sum() == 0
     assert env.state.z[..., 1].abs().max() < 0.1  # within 10 cm of the lane centre
+
+
+def test_learning_mask_is_updated_in_place_on_auto_reset():
+    env = _env()
+    held = env.learning_mask
+    for _ in range(30):
+        res = env.step(torch.ones(4, 5, 2) * env.action_scale)
+        assert env.learning_mask is held
+        assert torch.equal(held, ~(env.state.human | env.state.scripted))
+    assert res is not None

@@ -205,7 +205,11 @@ class FleetEnv:
         self.tick = 0
         self.comm_state = comms.empty(self.num_envs, self.num_agents, self.depth, self.device)
         self.state, self.params = self._fresh(self.num_envs)
-        self.learning_mask = ~(self.state.human | self.state.scripted)
+        mask = ~(self.state.human | self.state.scripted)
+        if hasattr(self, "learning_mask"):
+            self.learning_mask.copy_(mask)  # in place: callers may hold the tensor
+        else:
+            self.learning_mask = mask
         self._after_state_change()
         return Observation(self._observe(), self.global_state())
 
@@ -252,7 +256,7 @@ class FleetEnv:
             if isinstance(value, torch.Tensor):
                 value[idx] = getattr(params, name)
         comms.forget(self.comm_state, done)
-        self.learning_mask = ~(self.state.human | self.state.scripted)
+        self.learning_mask.copy_(~(self.state.human | self.state.scripted))  # in place: callers may hold it
 
     # ---------------------------------------------------------------- the API
 

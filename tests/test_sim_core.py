@@ -133,8 +133,9 @@ def test_ablation_modes_hold_the_lane_with_default_actions(changes):
 def test_learning_mask_is_updated_in_place_on_auto_reset():
     env = _env()
     held = env.learning_mask
+    resets = 0
     for _ in range(30):
-        res = env.step(torch.ones(4, 5, 2) * env.action_scale)
+        resets += int(env.step(torch.ones(4, 5, 2) * env.action_scale).done.sum())
         assert env.learning_mask is held
         assert torch.equal(held, ~(env.state.human | env.state.scripted))
-    assert res is not None
+    assert resets > 0

@@ -70,10 +70,7 @@ def tiny_policy(path: Path) -> str:
         [helper.make_tensor_value_info("action", TensorProto.FLOAT, ["batch", 2])],
         initializer=[numpy_helper.from_array(W, "W")])
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    meta = {policy_meta.LAYOUT_VERSION: LAYOUT.version, policy_meta.LAYOUT_HASH: LAYOUT.hash,
-            policy_meta.SCENARIO: "bench", policy_meta.ALGORITHM: "hand-made", policy_meta.ACTION_SCALE: "[1.0, 3.0]",
-            policy_meta.SOURCE_COMMIT: "bench"}
-    for k, v in meta.items():
+    for k, v in policy_meta.make_metadata("bench", "hand-made", [1.0, 3.0], "bench").items():
         model.metadata_props.add(key=k, value=v)
     onnx.save(model, str(path))
     return str(path)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Mapping
+from dataclasses import dataclass
 
 from marlcc.shared.observation import LAYOUT, ObservationLayout
 
@@ -30,7 +31,34 @@ ACTION_SCALE = "marlcc.action_scale"
 SOURCE_COMMIT = "marlcc.source_commit"
 """git commit of the code that trained and exported it ("unknown" outside a checkout)."""
 
-REQUIRED_KEYS = (LAYOUT_VERSION, LAYOUT_HASH, SCENARIO, ALGORITHM, ACTION_SCALE, SOURCE_COMMIT)
+ACTION_SPACE = "marlcc.action_space"
+"""What the output means: "virtual_control" (s'', d'' through feedback linearization) or "raw" (accel, curvature)."""
+OBSERVATION_SOURCE = "marlcc.observation_source"
+"""What the own-state features were built from in training: "belief" (filtered) or "raw" (latest measurements)."""
+LANE_KEEPING_ASSIST = "marlcc.lane_keeping_assist"
+""""true" when training added `shared.features.lane_keeping_accel` to the policy's lateral output."""
+
+REQUIRED_KEYS = (LAYOUT_VERSION, LAYOUT_HASH, SCENARIO, ALGORITHM, ACTION_SCALE, SOURCE_COMMIT, ACTION_SPACE,
+                 OBSERVATION_SOURCE, LANE_KEEPING_ASSIST)
+ACTION_SPACES = ("virtual_control", "raw")
+OBSERVATION_SOURCES = ("belief", "raw")
+
+
+@dataclass(frozen=True)
+class PolicyInterface:
+    """How a policy's input was made and its output is to be applied (what training did)."""
+
+    action_space: str = "virtual_control"
+    observation_source: str = "belief"
+    lane_keeping_assist: bool = True
+
+    def to_metadata(self) -> dict[str, str]:
+        return {ACTION_SPACE: self.action_space, OBSERVATION_SOURCE: self.observation_source,
+                LANE_KEEPING_ASSIST: "true" if self.lane_keeping_assist else "false"}
+
+
+VEHICLE_INTERFACE = PolicyInterface()
+"""The one interface the car's runtime implements: belief observation, virtual control, lane-keeping assist."""
 
 
 class PolicyMetadataError(ValueError):
@@ -59,3 +87,41 @@ def check_metadata(meta: Mapping[str, str], layout: ObservationLayout = LAYOUT) 
         raise PolicyMetadataError(
             f"{ACTION_SCALE} must be a JSON list of 2 positive numbers, got {meta[ACTION_SCALE]!r}")
     return [float(x) for x in scale]
+
+
+def make_metadata(scenario: str, algorithm: str, action_scale: list[float] | tuple[float, ...], commit: str,
+                  interface: PolicyInterface = VEHICLE_INTERFACE, layout: ObservationLayout = LAYOUT) -> dict[str, str]:
+    """The `metadata_props` of an exported policy (`marlcc-train export` and hand-made test models alike)."""
+    return {
+        LAYOUT_VERSION: layout.version,
+        LAYOUT_HASH: layout.hash,
+        SCENARIO: scenario,
+        ALGORITHM: algorithm,
+        ACTION_SCALE: json.dumps([float(x) for x in action_scale]),
+        SOURCE_COMMIT: commit,
+        **interface.to_metadata(),
+    }
+
+
+def interface(meta: Mapping[str, str]) -> PolicyInterface:
+    """The interface a model's metadata declares; PolicyMetadataError for a missing or unknown value."""
+    missing = [k for k in (ACTION_SPACE, OBSERVATION_SOURCE, LANE_KEEPING_ASSIST) if k not in meta]
+    if missing:
+        raise PolicyMetadataError(f"policy metadata lacks {missing}: re-export it with this code")
+    if meta[ACTION_SPACE] not in ACTION_SPACES:
+        raise PolicyMetadataError(f"{ACTION_SPACE} is {meta[ACTION_SPACE]!r}, expected one of {ACTION_SPACES}")
+    if meta[OBSERVATION_SOURCE] not in OBSERVATION_SOURCES:
+        raise PolicyMetadataError(
+            f"{OBSERVATION_SOURCE} is {meta[OBSERVATION_SOURCE]!r}, expected one of {OBSERVATION_SOURCES}")
+    if meta[LANE_KEEPING_ASSIST] not in ("true", "false"):
+        raise PolicyMetadataError(f"{LANE_KEEPING_ASSIST} is {meta[LANE_KEEPING_ASSIST]!r}, expected true or false")
+    return PolicyInterface(meta[ACTION_SPACE], meta[OBSERVATION_SOURCE], meta[LANE_KEEPING_ASSIST] == "true")
+
+
+def check_deployable(meta: Mapping[str, str], supported: PolicyInterface = VEHICLE_INTERFACE) -> None:
+    """Refuse a model trained with another interface than `supported` (e.g. a --no-dgc ablation on the car)."""
+    declared = interface(meta)
+    if declared != supported:
+        raise PolicyMetadataError(
+            f"policy interface {declared} differs from what this runtime implements ({supported}); "
+            "it was trained as an ablation (--no-dgc / --no-belief) or without lane-keeping assist")

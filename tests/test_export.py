@@ -91,3 +91,16 @@ def test_missing_or_bad_metadata_is_refused():
 def test_an_actor_of_the_wrong_width_is_refused(tmp_path):
     with pytest.raises(ValueError, match="actor takes 10 inputs"):
         export.export_actor(Actor(10, 2), tmp_path / "bad.onnx", "testbed", "marlcc", [1.0, 1.0])
+
+
+def test_the_interface_travels_and_the_car_refuses_an_ablation():
+    good = export.metadata("testbed", "marlcc", [1.0, 1.0], "c")
+    assert policy_meta.interface(good) == policy_meta.VEHICLE_INTERFACE
+    policy_meta.check_deployable(good)
+    raw = export.metadata("testbed", "marlcc_nodgc", [1.0, 1.0], "c",
+                          policy_meta.PolicyInterface("raw", "belief", True))
+    assert policy_meta.interface(raw).action_space == "raw"
+    with pytest.raises(policy_meta.PolicyMetadataError, match="differs from what this runtime implements"):
+        policy_meta.check_deployable(raw)
+    with pytest.raises(policy_meta.PolicyMetadataError, match="expected one of"):
+        policy_meta.interface({**good, policy_meta.OBSERVATION_SOURCE: "oracle"})

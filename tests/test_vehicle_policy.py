@@ -1,6 +1,5 @@
 """The ONNX policy on the car: a tiny model built with the onnx helper API (no torch), metadata checks."""
 
-import json
 
 import numpy as np
 import onnx
@@ -37,9 +36,7 @@ def write_model(path, weights: np.ndarray, bias: np.ndarray, meta: dict[str, str
 
 
 def default_meta() -> dict[str, str]:
-    return {policy_meta.LAYOUT_VERSION: LAYOUT.version, policy_meta.LAYOUT_HASH: LAYOUT.hash,
-            policy_meta.SCENARIO: "testbed", policy_meta.ALGORITHM: "marlcc",
-            policy_meta.ACTION_SCALE: json.dumps(SCALE), policy_meta.SOURCE_COMMIT: "test"}
+    return policy_meta.make_metadata("testbed", "marlcc", SCALE, "test")
 
 
 def tiny(tmp_path, rng, **kw) -> tuple[str, np.ndarray, np.ndarray]:
@@ -81,3 +78,11 @@ def test_wrong_input_name_and_missing_file_are_refused(tmp_path, rng):
         OnnxPolicy(path)
     with pytest.raises(PolicyError, match="not found"):
         OnnxPolicy(tmp_path / "nope.onnx")
+
+
+def test_an_ablation_model_is_refused_by_the_car(tmp_path, rng):
+    meta = policy_meta.make_metadata("testbed", "marlcc_nodgc", SCALE, "test",
+                                     policy_meta.PolicyInterface(action_space="raw"))
+    path, _, _ = tiny(tmp_path, rng, meta=meta)
+    with pytest.raises(PolicyError, match="differs from what this runtime implements"):
+        OnnxPolicy(path)

@@ -287,7 +287,11 @@ def cmd_export(ns: argparse.Namespace) -> int:
     a = ppo.Args(**ckpt["args"])
     label = "_".join([a.algorithm, *[t for t, on in (("noshap", a.no_shapley), ("nobelief", a.no_belief),
                                                        ("nodgc", a.no_dgc)) if on]])
-    path = export.export_actor(actor, ns.out, a.scenario, label, ckpt["action_scale"])
+    from marlcc.shared.policy_meta import PolicyInterface
+
+    # ppo.make_env always trains with the simulator's lane-keeping assist on (SimConfig default)
+    interface = PolicyInterface("raw" if a.no_dgc else "virtual_control", "raw" if a.no_belief else "belief", True)
+    path = export.export_actor(actor, ns.out, a.scenario, label, ckpt["action_scale"], interface=interface)
     print(f"wrote {path} ({path.stat().st_size:,} bytes)")
     if ns.check:
         dev = export.max_deviation(actor, path, count=ns.check)

@@ -184,11 +184,16 @@ def evaluate_cli(ns: argparse.Namespace) -> dict[str, Any]:
         no_belief, no_dgc = ns.no_belief or trained.no_belief, ns.no_dgc or trained.no_dgc
         source = str(ns.checkpoint)
     elif ns.onnx is not None:
+        from marlcc.shared import policy_meta
         from marlcc.trainer.export import load_policy
 
         session, _ = load_policy(ns.onnx)
-        scenario = ns.scenario or session.get_modelmeta().custom_metadata_map.get("marlcc.scenario", "testbed")
-        no_belief, no_dgc, source = ns.no_belief, ns.no_dgc, str(ns.onnx)
+        meta = session.get_modelmeta().custom_metadata_map
+        declared = policy_meta.interface(meta)
+        scenario = ns.scenario or meta.get(policy_meta.SCENARIO, "testbed")
+        no_belief = ns.no_belief or declared.observation_source == "raw"
+        no_dgc = ns.no_dgc or declared.action_space == "raw"
+        source = str(ns.onnx)
     else:
         scenario, no_belief, no_dgc, source = ns.scenario or "testbed", ns.no_belief, ns.no_dgc, ns.controller
     args = ppo.Args(scenario=scenario, num_envs=ns.num_envs, num_steps=1, total_env_steps=ns.num_envs,

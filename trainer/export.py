@@ -2,12 +2,12 @@
 
 The file is self-contained (weights inside, no `.data` side file) and carries the metadata of
 `shared.policy_meta` (observation layout version and hash, scenario, algorithm, action scale,
-source commit). The running observation normalization is part of the actor, so it is exported too.
+source commit, and the interface: action space, observation source, lane-keeping assist). The running
+observation normalization is part of the actor, so it is exported too.
 """
 
 from __future__ import annotations
 
-import json
 import pathlib
 import subprocess
 from collections.abc import Sequence
@@ -46,19 +46,14 @@ def source_commit(repo: pathlib.Path | None = None) -> str:
     return head + ("-dirty" if dirty else "")
 
 
-def metadata(scenario: str, algorithm: str, action_scale: Sequence[float], commit: str) -> dict[str, str]:
-    return {
-        policy_meta.LAYOUT_VERSION: LAYOUT.version,
-        policy_meta.LAYOUT_HASH: LAYOUT.hash,
-        policy_meta.SCENARIO: scenario,
-        policy_meta.ALGORITHM: algorithm,
-        policy_meta.ACTION_SCALE: json.dumps([float(x) for x in action_scale]),
-        policy_meta.SOURCE_COMMIT: commit,
-    }
+def metadata(scenario: str, algorithm: str, action_scale: Sequence[float], commit: str,
+             interface: policy_meta.PolicyInterface = policy_meta.VEHICLE_INTERFACE) -> dict[str, str]:
+    return policy_meta.make_metadata(scenario, algorithm, list(action_scale), commit, interface)
 
 
 def export_actor(actor: nn.Module, path: str | pathlib.Path, scenario: str, algorithm: str,
-                 action_scale: Sequence[float], commit: str | None = None) -> pathlib.Path:
+                 action_scale: Sequence[float], commit: str | None = None,
+                 interface: policy_meta.PolicyInterface = policy_meta.VEHICLE_INTERFACE) -> pathlib.Path:
     """Write the deterministic actor to one ONNX file with the policy metadata; returns the path."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -73,7 +68,7 @@ def export_actor(actor: nn.Module, path: str | pathlib.Path, scenario: str, algo
         output_names=[policy_meta.OUTPUT_NAME], dynamic_shapes={"obs": {0: torch.export.Dim("batch")}},
     )
     model = program.model_proto
-    props = metadata(scenario, algorithm, action_scale, commit if commit is not None else source_commit())
+    props = metadata(scenario, algorithm, action_scale, commit if commit is not None else source_commit(), interface)
     del model.metadata_props[:]
     for key, value in props.items():
         model.metadata_props.add(key=key, value=value)
@@ -88,7 +83,9 @@ def load_policy(path: str | pathlib.Path):
     import onnxruntime as ort
 
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    scale = policy_meta.check_metadata(session.get_modelmeta().custom_metadata_map)
+    meta = session.get_modelmeta().custom_metadata_map
+    scale = policy_meta.check_metadata(meta)
+    policy_meta.interface(meta)
     return session, scale
 
 

@@ -38,6 +38,7 @@ class OnnxPolicy:
         meta = self.session.get_modelmeta().custom_metadata_map
         try:
             self.action_scale = np.asarray(policy_meta.check_metadata(meta, LAYOUT), dtype=np.float64)
+            policy_meta.check_deployable(meta)
         except policy_meta.PolicyMetadataError as exc:
             raise PolicyError(f"policy model {path}: {exc}") from exc
         self.metadata = dict(meta)

@@ -12,14 +12,7 @@ from marlcc.trainer.sim.core import RouteMap
 from marlcc.trainer.sim.env import FleetEnv, SimConfig
 from marlcc.trainer.sim.sensing import WallIndex, mounts_for, scenario_walls
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: one intra-op thread is many times faster on a busy 2-core machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 RUNS, STEPS, DT = 32, 150, 0.05

@@ -16,14 +16,7 @@ from marlcc.trainer.sim.comms import CommConfig
 from marlcc.trainer.sim.core import RouteMap, advance, torch_params
 from marlcc.trainer.sim.env import FleetEnv, SimConfig
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: one intra-op thread is many times faster on a busy 2-core machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 SCENARIO_DIR = Path(__file__).resolve().parents[1] / "trainer" / "scenarios"

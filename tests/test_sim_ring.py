@@ -11,14 +11,7 @@ from marlcc.trainer.sim import controllers, observe
 from marlcc.trainer.sim.core import others_view
 from marlcc.trainer.sim.env import FleetEnv, SimConfig
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: one intra-op thread is many times faster on a busy 2-core machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.mark.slow

@@ -7,14 +7,7 @@ from marlcc.shared import sensors
 from marlcc.trainer.scenarios import testbed as testbed_scenario
 from marlcc.trainer.sim.sensing import WallIndex, full_ranges, mounts_for, noisy_ranges, scenario_walls, true_ranges
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: one intra-op thread is many times faster on a busy 2-core machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 HL, HW = 0.2, 0.1  # toy car half length / width

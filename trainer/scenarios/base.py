@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from marlcc.shared.model import VehicleParams
+from marlcc.shared.model import FULL_SIZE_CAR, VehicleParams
 from marlcc.shared.track import Track
 
 
@@ -112,6 +112,20 @@ class Scenario(ABC):
         for e in range(num_envs):
             human[e, rng.choice(idx, size=count, replace=False)] = True
         return human
+
+    def set_road_traffic(self, num_agents: int, human_fraction: float, target_speed_mps: float,
+                         horizon_s: float) -> None:
+        """Full-size cars on public-road geometry (intersection, merge): vehicle, spacing policy, IDM humans,
+        20 Hz steps without substeps and an 80 m radio range."""
+        self.vehicle = FULL_SIZE_CAR
+        self.num_agents, self.human_fraction = num_agents, human_fraction
+        self.target_speed_mps = target_speed_mps
+        self.standstill_m, self.time_headway_s = 2.0, 0.6
+        self.idm = IdmParams(desired_speed_mps=target_speed_mps, time_headway_s=1.2, standstill_m=2.0,
+                             max_accel_mps2=1.5, comfort_decel_mps2=2.0)
+        self.dt_s, self.substeps = 0.05, 1
+        self.horizon_steps = int(round(horizon_s / self.dt_s))
+        self.comm_range_m = 80.0
 
     def validate(self) -> None:
         """Fail early with a message naming the bad value."""

@@ -17,9 +17,8 @@ import math
 
 import numpy as np
 
-from marlcc.shared.model import FULL_SIZE_CAR
 from marlcc.shared.track import Segment, Track
-from marlcc.trainer.scenarios.base import Conflict, IdmParams, Scenario, Spawn
+from marlcc.trainer.scenarios.base import Conflict, Scenario, Spawn
 
 
 def _approaches(half_length_m: float, lane_width_m: float) -> tuple[Track, ...]:
@@ -65,16 +64,8 @@ class Intersection(Scenario):
                 if hit is not None:
                     conflicts.append(Conflict(i, hit[0], j, hit[1]))
         self.conflicts = tuple(conflicts)
-        self.vehicle = FULL_SIZE_CAR
-        self.num_agents, self.human_fraction = num_agents, human_fraction
-        self.target_speed_mps = target_speed_mps
-        self.standstill_m, self.time_headway_s = 2.0, 0.6
-        self.idm = IdmParams(desired_speed_mps=target_speed_mps, time_headway_s=1.2, standstill_m=2.0,
-                             max_accel_mps2=1.5, comfort_decel_mps2=2.0)
-        self.dt_s, self.substeps = 0.05, 1
-        self.horizon_steps = int(round(horizon_s / self.dt_s))
+        self.set_road_traffic(num_agents, human_fraction, target_speed_mps, horizon_s)
         self.exit_margin_m = 5.0
-        self.comm_range_m = 80.0
         self.validate()
 
     def spawn(self, rng: np.random.Generator, num_envs: int) -> Spawn:

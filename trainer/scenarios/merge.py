@@ -19,9 +19,8 @@ import math
 
 import numpy as np
 
-from marlcc.shared.model import FULL_SIZE_CAR
 from marlcc.shared.track import Segment, Track
-from marlcc.trainer.scenarios.base import Conflict, IdmParams, Scenario, Spawn
+from marlcc.trainer.scenarios.base import Conflict, Scenario, Spawn
 
 
 def _routes(before_m: float, after_m: float, lane_width_m: float, angle_rad: float, arc_m: float):
@@ -48,15 +47,7 @@ class Merge(Scenario):
         self.lane_of_route = (0, 0)
         self.lane_offset_m = (-s_main, -s_ramp)
         self.conflicts = (Conflict(0, s_main, 1, s_ramp), Conflict(1, s_ramp, 0, s_main))
-        self.vehicle = FULL_SIZE_CAR
-        self.num_agents, self.human_fraction = num_agents, human_fraction
-        self.target_speed_mps = target_speed_mps
-        self.standstill_m, self.time_headway_s = 2.0, 0.6
-        self.idm = IdmParams(desired_speed_mps=target_speed_mps, time_headway_s=1.2, standstill_m=2.0,
-                             max_accel_mps2=1.5, comfort_decel_mps2=2.0)
-        self.dt_s, self.substeps = 0.05, 1
-        self.horizon_steps = int(round(horizon_s / self.dt_s))
-        self.comm_range_m = 80.0
+        self.set_road_traffic(num_agents, human_fraction, target_speed_mps, horizon_s)
         self.validate()
 
     def spawn(self, rng: np.random.Generator, num_envs: int) -> Spawn:

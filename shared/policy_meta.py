@@ -124,4 +124,5 @@ def check_deployable(meta: Mapping[str, str], supported: PolicyInterface = VEHIC
     if declared != supported:
         raise PolicyMetadataError(
             f"policy interface {declared} differs from what this runtime implements ({supported}); "
-            "it was trained as an ablation (--no-dgc / --no-belief) or without lane-keeping assist")
+            "it was trained as an ablation (--no-dgc / --no-belief), or policy.lane_keeping_assist in the car's "
+            "config differs from training")

@@ -86,3 +86,10 @@ def test_an_ablation_model_is_refused_by_the_car(tmp_path, rng):
     path, _, _ = tiny(tmp_path, rng, meta=meta)
     with pytest.raises(PolicyError, match="differs from what this runtime implements"):
         OnnxPolicy(path)
+
+
+def test_a_lane_keeping_mismatch_with_the_config_is_refused(tmp_path, rng):
+    path, _, _ = tiny(tmp_path, rng)
+    OnnxPolicy(path, lane_keeping_assist=True)
+    with pytest.raises(PolicyError, match="lane_keeping_assist"):
+        OnnxPolicy(path, lane_keeping_assist=False)

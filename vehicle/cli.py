@@ -93,7 +93,7 @@ def check(cfg) -> int:
             print(f"device {name}: FAILED to open {port}: {exc}")
     if cfg.policy.controller == "policy":
         try:
-            policy = OnnxPolicy(cfg.policy.path)
+            policy = OnnxPolicy(cfg.policy.path, cfg.policy.lane_keeping_assist)
             print(f"policy: ok ({cfg.policy.path}, action scale {policy.action_scale.tolist()})")
         except PolicyError as exc:
             ok = False

@@ -22,7 +22,7 @@ class PolicyError(RuntimeError):
 
 
 class OnnxPolicy:
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, lane_keeping_assist: bool = True) -> None:
         path = Path(path)
         if not path.is_file():
             raise PolicyError(f"policy model {path}: not found")
@@ -38,7 +38,7 @@ class OnnxPolicy:
         meta = self.session.get_modelmeta().custom_metadata_map
         try:
             self.action_scale = np.asarray(policy_meta.check_metadata(meta, LAYOUT), dtype=np.float64)
-            policy_meta.check_deployable(meta)
+            policy_meta.check_deployable(meta, policy_meta.PolicyInterface(lane_keeping_assist=lane_keeping_assist))
         except policy_meta.PolicyMetadataError as exc:
             raise PolicyError(f"policy model {path}: {exc}") from exc
         self.metadata = dict(meta)

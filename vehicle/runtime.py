@@ -123,7 +123,8 @@ class Devices:
 class Runtime:
     def __init__(self, cfg: CarConfig, log_path: str | Path | None = None) -> None:
         self.cfg = cfg
-        self.policy = OnnxPolicy(cfg.policy.path) if cfg.policy.controller == "policy" else None
+        self.policy = (OnnxPolicy(cfg.policy.path, cfg.policy.lane_keeping_assist)
+                       if cfg.policy.controller == "policy" else None)
         self.brain = CarBrain(cfg, self.policy)
         self.devices = Devices(cfg)
         p = cfg.peers

@@ -59,6 +59,8 @@ def _add_args_options(parser: argparse.ArgumentParser) -> None:
         if f.name == "env_kwargs":
             parser.add_argument("--env", dest="env_kwargs", action="append", default=[], metavar="KEY=JSON",
                                 help="extra scenario keyword, e.g. --env packet_loss=0.1 (repeatable)")
+        elif isinstance(default, bool) and f.name.startswith("no_"):  # ablation switches: --no-shapley, ...
+            parser.add_argument(flag, dest=f.name, action="store_true", default=default, help=help_)
         elif isinstance(default, bool):
             parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=default, help=help_)
         elif default is None:  # optional fields: their annotation names the type

@@ -132,3 +132,11 @@ def test_learning_mask_is_updated_in_place_on_auto_reset():
         assert env.learning_mask is held
         assert torch.equal(held, ~(env.state.human | env.state.scripted))
     assert resets > 0
+
+
+def test_reward_overrides_replace_weights_and_unknown_names_are_refused():
+    env = FleetEnv("testbed", SimConfig(num_envs=2, seed=0, reward_overrides={"collision": 50.0}))
+    assert env.weights.collision == 50.0 and env.weights.progress == FleetEnv(
+        "testbed", SimConfig(num_envs=2, seed=0)).weights.progress
+    with pytest.raises(ValueError, match="unknown reward weights \\['colision'\\]"):
+        FleetEnv("testbed", SimConfig(num_envs=2, seed=0, reward_overrides={"colision": 50.0}))

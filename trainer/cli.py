@@ -59,6 +59,10 @@ def _add_args_options(parser: argparse.ArgumentParser) -> None:
         if f.name == "env_kwargs":
             parser.add_argument("--env", dest="env_kwargs", action="append", default=[], metavar="KEY=JSON",
                                 help="extra scenario keyword, e.g. --env packet_loss=0.1 (repeatable)")
+        elif f.name == "reward_weights":
+            parser.add_argument("--reward", dest="reward_weights", action="append", default=[], metavar="NAME=VALUE",
+                                help="reward weight override, e.g. --reward collision=50 (repeatable; "
+                                     "trainer.sim.rewards.RewardWeights)")
         elif isinstance(default, bool) and f.name.startswith("no_"):  # ablation switches: --no-shapley, ...
             parser.add_argument(flag, dest=f.name, action="store_true", default=default, help=help_)
         elif isinstance(default, bool):
@@ -176,6 +180,7 @@ def cmd_train(ns: argparse.Namespace, out: TextIO = sys.stderr) -> int:
     fields = {f.name for f in dataclasses.fields(ppo.Args)}
     values = {k: v for k, v in vars(ns).items() if k in fields}
     values["env_kwargs"] = _parse_env_kwargs(ns.env_kwargs)
+    values["reward_weights"] = _parse_env_kwargs(ns.reward_weights)
     if values.get("total_env_steps") is None:
         values.pop("total_env_steps")
     args = ppo.Args(**values)

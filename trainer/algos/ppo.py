@@ -99,6 +99,8 @@ class Args:
     """ablation: raw (accel, curvature) actions instead of the feedback-linearized virtual control"""
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     """extra keyword arguments of the scenario (e.g. packet_loss)"""
+    reward_weights: dict[str, float] = field(default_factory=dict)
+    """reward weight overrides of the simulator (trainer.sim.rewards.RewardWeights, e.g. collision=50)"""
     torch_threads: int = 0
     """torch intra-op threads (0: torch's default)"""
     device: str = "cpu"
@@ -144,7 +146,7 @@ def make_env(args: Args) -> VecEnv:
     if args.num_agents is not None:
         kwargs["num_agents"] = args.num_agents
     config = SimConfig(num_envs=args.num_envs, belief=not args.no_belief, dgc=not args.no_dgc, seed=args.seed,
-                       device=args.device)
+                       device=args.device, reward_overrides=dict(args.reward_weights))
     return FleetEnv(args.scenario, config, **kwargs)
 
 

@@ -17,6 +17,7 @@ and each coalition selects per agent, so the cost is two dynamics steps plus C r
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from dataclasses import dataclass, field
 
@@ -84,6 +85,8 @@ class SimConfig:
     """None: CommConfig with the scenario's radio range."""
     rewards: RewardWeights | None = None
     """None: RewardWeights with the scenario's spacing mode."""
+    reward_overrides: dict[str, float] = field(default_factory=dict)
+    """RewardWeights fields replaced on top of `rewards` (e.g. {"collision": 50.0}); unknown names are errors."""
     terminate_on_collision: bool = True
     k_near: int = 4
     """Near cars checked for contact."""
@@ -166,6 +169,11 @@ class FleetEnv:
         self.comm = cfg.comm or comms.CommConfig(range_m=sc.comm_range_m)
         self.comm.validate()
         self.weights = cfg.rewards or RewardWeights(two_sided_spacing=sc.two_sided_spacing)
+        unknown = set(cfg.reward_overrides) - {f.name for f in dataclasses.fields(RewardWeights)}
+        if unknown:
+            raise ValueError(f"unknown reward weights {sorted(unknown)}; known: "
+                             f"{[f.name for f in dataclasses.fields(RewardWeights)]}")
+        self.weights = dataclasses.replace(self.weights, **cfg.reward_overrides)
         self.routes = RouteMap(sc, self.device)
         self.table = conflict_table(sc, self.device)
         self.nominal = sc.vehicle

@@ -269,3 +269,26 @@ def test_imitation_pretraining_copies_the_controller():
     assert learner.pretrained and stats["imitation_samples"] == 2 * 40 * 4 * 5  # rounds, steps, envs, cars
     assert after < 0.5 * before, (before, after)  # on held-out states of the controller
     assert learner.global_step == 3 * 40 * 4  # the imitation frames count in the budget
+
+
+@pytest.mark.slow
+def test_bc_regularized_ppo_pulls_the_actor_towards_the_controller():
+    """Same seed, same PPO: with bc_coef the actor ends nearer CACC's actions than without it."""
+    torch.set_num_threads(1)
+
+    def distance(bc_coef: float) -> float:
+        args = small_args(scenario="testbed", algorithm="mappo", num_envs=4, num_steps=16,
+                          total_env_steps=4 * 16 * 20, pretrain_controller="cacc", pretrain_steps=4,
+                          pretrain_rounds=1, pretrain_epochs=1, bc_coef=bc_coef,
+                          env_kwargs={"human_fraction": 0.0, "horizon_s": 5.0})
+        learner = ppo.Learner(args)
+        for _ in range(6):
+            learner.iterate()
+        obs, targets, _ = learner._drive_and_label(drive_with_actor=False)
+        with torch.no_grad():
+            return ((learner.agent.actor.mean(obs) - targets) ** 2).sum(-1).mean().item()
+
+    free, regularized = distance(0.0), distance(5.0)
+    assert regularized < 0.5 * free, (free, regularized)
+    with pytest.raises(ValueError, match="set pretrain_controller"):
+        small_args(bc_coef=1.0)

@@ -145,7 +145,7 @@ def build_parser() -> argparse.ArgumentParser:
 # -- train ------------------------------------------------------------------------------------------
 CSV_FIELDS = ("iteration", "global_step", "wall_s", "episode_return", "episodes", "episode_collisions",
               "mean_step_reward", "policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac",
-              "explained_variance", "frames_per_s", "rollout_s", "update_s", "credit_s", "learning_rate")
+              "explained_variance", "frames_per_s", "rollout_s", "update_s", "credit_s", "learning_rate", "bc_loss")
 
 
 RESUMABLE_CHANGES = ("total_env_steps", "torch_threads")

@@ -87,6 +87,9 @@ class Args:
     """DAgger rounds of the imitation (round 0 drives with the controller, later rounds with the actor)"""
     pretrain_epochs: int = 10
     """passes of the imitation regression over the aggregated samples, per round"""
+    bc_coef: float = 0.0
+    """keep the actor's mean near the pretrain controller's action on the rollout observations during PPO
+    (behaviour-cloning regularized PPO; 0: off; needs pretrain_controller)"""
     shapley_method: str = "auto"
     """auto, exact, mc or factorised (marlcc only)"""
     shapley_samples: int = 100
@@ -114,6 +117,8 @@ class Args:
         shapley.resolve_method(self.shapley_method, 1)
         if self.pretrain_controller not in (None, "cacc", "idm"):
             raise ValueError(f"pretrain_controller {self.pretrain_controller!r}: choose cacc, idm or None")
+        if self.bc_coef > 0 and self.pretrain_controller is None:
+            raise ValueError("bc_coef > 0 regularizes towards the pretrain controller: set pretrain_controller")
         for name in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "total_env_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -393,8 +398,9 @@ class Learner:
         b_target = self.agent.value_norm(b_ret.unsqueeze(-1)).squeeze(-1)
         B = b_obs.shape[0]
         mb = max(1, B // a.num_minibatches)
+        b_label = self._controller_labels(b_obs) if a.bc_coef > 0 else None
         stats: dict[str, list[float]] = {k: [] for k in ("policy_loss", "value_loss", "entropy", "approx_kl",
-                                                           "clipfrac")}
+                                                           "clipfrac", "bc_loss")}
         for _ in range(a.update_epochs):
             perm = torch.randperm(B, device=self.device)
             for start in range(0, B, mb):
@@ -415,6 +421,10 @@ class Learner:
                 v_loss = 0.5 * v_loss.mean()
                 entropy = dist.entropy().sum(-1).mean()
                 loss = pg_loss + a.vf_coef * v_loss - a.ent_coef * entropy
+                if b_label is not None:
+                    bc_loss = ((self.agent.actor.mean(b_obs[idx]) - b_label[idx]) ** 2).sum(-1).mean()
+                    loss = loss + a.bc_coef * bc_loss
+                    stats["bc_loss"].append(bc_loss.item())
                 self.optimizer.zero_grad()
                 loss.backward()
                 nn.utils.clip_grad_norm_(self.agent.parameters(), a.max_grad_norm)
@@ -431,11 +441,19 @@ class Learner:
         self.agent.actor.obs_norm.update(b_obs)
         self.agent.critic.obs_norm.update(b_obs)
         self.agent.critic.state_norm.update(rollout.state)
-        out = {k: sum(v) / len(v) for k, v in stats.items()}
+        out = {k: sum(v) / len(v) for k, v in stats.items() if v}
         var_y = b_ret.var()
         residual = (b_ret - rollout.values[sel]).var()
         out["explained_variance"] = float("nan") if var_y == 0 else (1 - residual / var_y).item()
         return out
+
+    @torch.no_grad()
+    def _controller_labels(self, obs: torch.Tensor) -> torch.Tensor:
+        """The pretrain controller's actions in [-1, 1] for observations [..., O]."""
+        from marlcc.trainer.evaluate import controller_policy
+
+        scale = self.env.action_scale.to(self.device)
+        return (controller_policy(self.env, self.args.pretrain_controller)(obs) / scale).clamp(-1.0, 1.0)
 
     @torch.no_grad()
     def _drive_and_label(self, drive_with_actor: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -75,8 +75,8 @@ def test_fleet_cacc_five_cars(tmp_path):
     assert (tmp_path / "fleet.png").stat().st_size > 10_000
 
 
-@pytest.mark.skipif(not POLICY.exists(), reason=f"{POLICY} not shipped yet (the learner issue trains it)")
 def test_fleet_policy_five_cars(tmp_path):
+    assert POLICY.exists(), f"{POLICY} is the shipped policy (README: the shipped policy); it must be in the tree"
     code, report, log = run_fleet(tmp_path, "--controller", "policy", "--policy", str(POLICY))
     assert code == 0, log
     assert report["run"]["controller"] == "policy"

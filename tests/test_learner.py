@@ -292,3 +292,20 @@ def test_bc_regularized_ppo_pulls_the_actor_towards_the_controller():
     assert regularized < 0.5 * free, (free, regularized)
     with pytest.raises(ValueError, match="set pretrain_controller"):
         small_args(bc_coef=1.0)
+
+
+def test_init_from_starts_a_new_run_from_a_checkpoints_networks():
+    torch.manual_seed(0)
+    source = ppo.Learner(small_args(seed=1, total_env_steps=16 * 40), env=LinePlatoon(seed=1))
+    source.iterate()
+    ckpt = source.state_dict()
+    tuned = ppo.Learner(small_args(seed=2, init_log_std=-2.0), env=LinePlatoon(seed=2))
+    tuned.init_from(ckpt)
+    obs = torch.randn(8, source.env.obs_dim)
+    with torch.no_grad():
+        assert torch.equal(tuned.agent.actor.mean(obs), source.agent.actor.mean(obs))
+        assert torch.allclose(tuned.agent.actor.log_std, torch.full_like(tuned.agent.actor.log_std, -2.0))
+    assert tuned.pretrained and tuned.iteration == 0
+    ckpt["dims"] = {**ckpt["dims"], "obs": ckpt["dims"]["obs"] + 1}
+    with pytest.raises(ValueError, match="do not fit"):
+        tuned.init_from(ckpt)

@@ -105,6 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--run-dir", type=pathlib.Path, help="output folder (default runs/<scenario>_<algo>_s<seed>)")
     train.add_argument("--runs-root", type=pathlib.Path, default=pathlib.Path("runs"), help="parent of run folders")
     train.add_argument("--resume", action="store_true", help="continue from <run-dir>/checkpoint.pt")
+    train.add_argument("--init-from", type=pathlib.Path, metavar="CHECKPOINT",
+                       help="fine-tune: a new run starting from this checkpoint's networks (imitation skipped)")
     train.add_argument("--checkpoint-every", type=int, default=10, help="iterations between checkpoints")
     train.add_argument("--max-minutes", type=float, default=None,
                        help="stop (with a checkpoint) after this wall time; --resume continues")
@@ -202,6 +204,9 @@ def cmd_train(ns: argparse.Namespace, out: TextIO = sys.stderr) -> int:
         learner.load_state_dict(ckpt)
         wall_offset = ckpt.get("wall_s", 0.0)
         print(f"resumed {ckpt_path} at iteration {learner.iteration}", file=out)
+    elif ns.init_from is not None:
+        learner.init_from(torch.load(ns.init_from, weights_only=False))
+        print(f"fine-tuning from {ns.init_from}", file=out)
     (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2))
     writer = None
     if not ns.no_tensorboard:

@@ -555,6 +555,16 @@ class Learner:
             "action_scale": self.env.action_scale.tolist(),
         }
 
+    def init_from(self, ckpt: dict[str, Any]) -> None:
+        """Fine-tuning: start from a checkpoint's networks and normalizers (a fresh optimizer, this run's
+        counters and init_log_std); the imitation phase counts as done."""
+        if ckpt["dims"] != {"obs": self.env.obs_dim, "state": self.env.state_dim, "action": self.env.action_dim}:
+            raise ValueError(f"checkpoint dims {ckpt['dims']} do not fit this run's env")
+        self.agent.load_state_dict(ckpt["agent"])
+        with torch.no_grad():
+            self.agent.actor.log_std.fill_(self.args.init_log_std)
+        self.pretrained = True
+
     def load_state_dict(self, ckpt: dict[str, Any]) -> None:
         """Resume: networks, optimizer, counters and random streams (the envs start fresh episodes)."""
         self.agent.load_state_dict(ckpt["agent"])

@@ -138,3 +138,14 @@ def test_guard_brakes_on_time_to_collision_and_min_gap():
     assert out.state == "min_gap"
     out = g.apply(0.8, 0.0, healthy(ahead_gap_m=1.0, ahead_closing_mps=0.1), 0.05)
     assert out.state == "ok"
+
+
+def test_a_frozen_imu_signal_is_detected_after_the_limit_and_recovers():
+    from marlcc.vehicle.health import FrozenSignal
+
+    sig = FrozenSignal(limit=3)
+    assert not any(sig.observe((0.1, 0.2, 9.8)) for _ in range(3))  # first reading + 2 repeats
+    assert sig.observe((0.1, 0.2, 9.8))  # the 3rd repeat
+    assert not sig.observe((0.1, 0.2, 9.81))  # any change: live again
+    off = FrozenSignal(limit=0)
+    assert not any(off.observe((1.0,)) for _ in range(100))

@@ -165,6 +165,10 @@ class CaccSection:
 class SafetySection:
     imu_stale_s: float = 0.3
     """No valid IMU sample for this long -> controlled stop."""
+    imu_frozen_samples: int = 0
+    """This many bit-identical IMU packets in a row (accel and gyro both) mean a stuck IMU: its samples stop
+    counting as valid, so after imu_stale_s the car stops under control (0: no check, the default: with it
+    on, the HIL fleet's queue behind the stopped car bumped at creeping speed; see README)."""
     ranges_stale_s: float = 1.0
     """No valid range from any ultrasonic sensor for this long -> controlled stop."""
     max_position_std_m: float = 0.5
@@ -324,7 +328,10 @@ def validate(cfg: CarConfig) -> CarConfig:
     _require(cfg.policy.controller != "policy" or bool(cfg.policy.path), "policy.path",
              "required when policy.controller = 'policy'")
     for f in fields(SafetySection):
-        _require(getattr(cfg.safety, f.name) > 0, f"safety.{f.name}", "must be > 0")
+        if f.name == "imu_frozen_samples":
+            _require(cfg.safety.imu_frozen_samples >= 0, "safety.imu_frozen_samples", "must be >= 0 (0: off)")
+        else:
+            _require(getattr(cfg.safety, f.name) > 0, f"safety.{f.name}", "must be > 0")
     for f in fields(CaccSection):
         _require(getattr(cfg.cacc, f.name) >= 0, f"cacc.{f.name}", "must be >= 0")
     _require(cfg.cacc.headway_s > 0 or cfg.cacc.standstill_m > 0, "cacc.headway_s",

@@ -26,3 +26,26 @@ class InputHealth:
     def view(self, now_s: float) -> dict[str, dict[str, float | bool]]:
         return {n: {"age_s": round(self.age(n, now_s), 4) if n in self.last_s else None,
                     "stale": self.stale(n, now_s)} for n in self.limits_s}
+
+
+@dataclass
+class FrozenSignal:
+    """Counts consecutive bit-identical readings of one sensor channel.
+
+    A live MEMS IMU's noise (several LSB) never repeats every axis exactly `limit` times in a row, so a run
+    that long means the device is stuck: its packets keep coming with valid checksums but carry no news.
+    """
+
+    limit: int
+    """Consecutive identical readings that make the signal frozen (0: never)."""
+    last: tuple | None = None
+    repeats: int = 0
+
+    def observe(self, reading: tuple) -> bool:
+        self.repeats = self.repeats + 1 if reading == self.last else 0
+        self.last = reading
+        return self.frozen
+
+    @property
+    def frozen(self) -> bool:
+        return self.limit > 0 and self.repeats >= self.limit

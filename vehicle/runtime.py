@@ -23,7 +23,7 @@ from marlcc.shared import sensors
 from marlcc.vehicle.brain import CarBrain, Decision, Sample
 from marlcc.vehicle.config import CarConfig
 from marlcc.vehicle.drivers import imu, maestro, ultrasonic
-from marlcc.vehicle.health import InputHealth
+from marlcc.vehicle.health import FrozenSignal, InputHealth
 from marlcc.vehicle.peers import LinkEmulator, PeerLink, PeerTable
 from marlcc.vehicle.policy import OnnxPolicy
 from marlcc.vehicle.ratekeeper import RateKeeper, Tick
@@ -74,6 +74,10 @@ class Devices:
         self.latest_range: dict[str, tuple[float, float]] = {}
         """Mount -> (arrival time, range m) of its latest valid reading."""
         self.front_closing_mps = 0.0
+        self.imu_frozen = {kind: FrozenSignal(cfg.safety.imu_frozen_samples) for kind in (imu.TYPE_ACCEL,
+                                                                                          imu.TYPE_GYRO)}
+        self.imu_frozen_ticks = 0
+        """Ticks whose IMU packets were refused as frozen (status: devices.imu_frozen_ticks)."""
 
     def start(self) -> None:
         self.imu.start()
@@ -87,18 +91,23 @@ class Devices:
         self.motor.close()
 
     def health(self) -> dict[str, Any]:
-        out = {"imu": self.imu.health().__dict__, "motor": {"port": self.motor.port, "connected": self.motor.connected,
-                                                            "writes": self.motor.writes,
-                                                            "write_errors": self.motor.write_errors}}
+        out = {"imu": {**self.imu.health().__dict__, "frozen_ticks": self.imu_frozen_ticks},
+               "motor": {"port": self.motor.port, "connected": self.motor.connected, "writes": self.motor.writes,
+                         "write_errors": self.motor.write_errors}}
         out.update({f"ultrasonic.{m}": p.health().__dict__ for m, p in self.ranges.items()})
         return out
 
     def sample(self, now_s: float, health: InputHealth, ranges_stale_s: float) -> Sample:
         out = Sample()
         packets = self.imu.drain()
+        for _, p in packets:
+            if p.kind in self.imu_frozen:
+                self.imu_frozen[p.kind].observe(p.values)
+        frozen = all(d.frozen for d in self.imu_frozen.values())  # accel and gyro both repeat
+        self.imu_frozen_ticks += bool(packets) and frozen
         accel = [p.values for t, p in packets if p.kind == imu.TYPE_ACCEL]
         gyro = [p.values[2] for t, p in packets if p.kind == imu.TYPE_GYRO]
-        if accel and gyro:
+        if accel and gyro and not frozen:
             out.imu_accel_xy = np.mean(np.asarray(accel)[:, :2], axis=0).tolist()
             out.imu_gyro_z = float(np.mean(gyro))
             health.update("imu", max(t for t, _ in packets))

@@ -193,8 +193,8 @@ def cmd_train(ns: argparse.Namespace, out: TextIO = sys.stderr) -> int:
     ckpt = torch.load(ckpt_path, weights_only=False) if ns.resume and ckpt_path.exists() else None
     if ckpt is not None:
         now = dataclasses.asdict(args)
-        diff = {k: (ckpt["args"].get(k), v) for k, v in now.items()
-                if ckpt["args"].get(k) != v and k not in RESUMABLE_CHANGES}
+        before = {**dataclasses.asdict(ppo.Args()), **ckpt["args"]}  # fields added since take their defaults
+        diff = {k: (before[k], v) for k, v in now.items() if before[k] != v and k not in RESUMABLE_CHANGES}
         if diff:
             raise SystemExit(f"marlcc-train: --resume with different settings {diff} (checkpoint, now)")
     run_dir.mkdir(parents=True, exist_ok=True)

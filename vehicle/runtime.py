@@ -77,7 +77,7 @@ class Devices:
         self.imu_frozen = {kind: FrozenSignal(cfg.safety.imu_frozen_samples) for kind in (imu.TYPE_ACCEL,
                                                                                           imu.TYPE_GYRO)}
         self.imu_frozen_ticks = 0
-        """Ticks whose IMU packets were refused as frozen (status: devices.imu_frozen_ticks)."""
+        """Ticks whose IMU packets were refused as frozen (status: devices.imu.frozen_ticks)."""
 
     def start(self) -> None:
         self.imu.start()

@@ -459,15 +459,12 @@ class Learner:
     def _drive_and_label(self, drive_with_actor: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(obs [B, O], the controller's actions in [-1, 1] [B, A], states [T, E, S]) over `pretrain_steps`,
         driving with the controller or with the actor's mean (DAgger: the states the actor itself visits)."""
-        from marlcc.trainer.evaluate import controller_policy
-
         a, e = self.args, self.env
-        expert = controller_policy(e, a.pretrain_controller)
         scale = e.action_scale.to(self.device)
         obs, targets, states = [], [], []
         for _ in range(a.pretrain_steps):
             mask = e.learning_mask.to(self.device).bool()
-            label = (expert(self._next.obs) / scale).clamp(-1.0, 1.0)
+            label = self._controller_labels(self._next.obs)
             drive = self.agent.actor(self._next.obs).clamp(-1.0, 1.0) if drive_with_actor else label
             obs.append(self._next.obs[mask])
             targets.append(label[mask])

@@ -74,8 +74,9 @@ class Devices:
         self.latest_range: dict[str, tuple[float, float]] = {}
         """Mount -> (arrival time, range m) of its latest valid reading."""
         self.front_closing_mps = 0.0
-        self.imu_frozen = {kind: FrozenSignal(cfg.safety.imu_frozen_samples) for kind in (imu.TYPE_ACCEL,
-                                                                                          imu.TYPE_GYRO)}
+        limit = cfg.safety.imu_frozen_samples
+        self.imu_frozen = {kind: FrozenSignal(limit) for kind in (imu.TYPE_ACCEL, imu.TYPE_GYRO)} if limit else {}
+        """Packet type -> its frozen-signal counter; empty when the check is off (nothing added to the tick)."""
         self.imu_frozen_ticks = 0
         """Ticks whose IMU packets were refused as frozen (status: devices.imu.frozen_ticks)."""
 
@@ -103,7 +104,7 @@ class Devices:
         for _, p in packets:
             if p.kind in self.imu_frozen:
                 self.imu_frozen[p.kind].observe(p.values)
-        frozen = all(d.frozen for d in self.imu_frozen.values())  # accel and gyro both repeat
+        frozen = bool(self.imu_frozen) and all(d.frozen for d in self.imu_frozen.values())  # accel and gyro
         self.imu_frozen_ticks += bool(packets) and frozen
         accel = [p.values for t, p in packets if p.kind == imu.TYPE_ACCEL]
         gyro = [p.values[2] for t, p in packets if p.kind == imu.TYPE_GYRO]

@@ -38,6 +38,10 @@ OBSERVATION_SOURCE = "marlcc.observation_source"
 LANE_KEEPING_ASSIST = "marlcc.lane_keeping_assist"
 """"true" when training added `shared.features.lane_keeping_accel` to the policy's lateral output."""
 
+TRAINING = "marlcc.training"
+"""Optional JSON object: how the policy was trained (algorithm, credit method, seed, frames, iterations,
+pretraining "none" or the imitated controller, init_from "none" or the fine-tuned checkpoint); informative only."""
+
 REQUIRED_KEYS = (LAYOUT_VERSION, LAYOUT_HASH, SCENARIO, ALGORITHM, ACTION_SCALE, SOURCE_COMMIT, ACTION_SPACE,
                  OBSERVATION_SOURCE, LANE_KEEPING_ASSIST)
 ACTION_SPACES = ("virtual_control", "raw")
@@ -90,9 +94,12 @@ def check_metadata(meta: Mapping[str, str], layout: ObservationLayout = LAYOUT) 
 
 
 def make_metadata(scenario: str, algorithm: str, action_scale: list[float] | tuple[float, ...], commit: str,
-                  interface: PolicyInterface = VEHICLE_INTERFACE, layout: ObservationLayout = LAYOUT) -> dict[str, str]:
+                  interface: PolicyInterface = VEHICLE_INTERFACE, layout: ObservationLayout = LAYOUT,
+                  training: Mapping[str, object] | None = None) -> dict[str, str]:
     """The `metadata_props` of an exported policy (`marlcc-train export` and hand-made test models alike)."""
+    extra = {TRAINING: json.dumps(dict(training), sort_keys=True)} if training is not None else {}
     return {
+        **extra,
         LAYOUT_VERSION: layout.version,
         LAYOUT_HASH: layout.hash,
         SCENARIO: scenario,

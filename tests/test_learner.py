@@ -16,7 +16,7 @@ class LinePlatoon:
 
     Car 0 follows a virtual leader. Action 0 is the acceleration; action 1 a lateral acceleration
     that should keep the lateral offset at zero. Local reward -(gap error^2 + speed error^2 +
-    offset^2); the team reward is their sum, so coalition values are exact counterfactual steps.
+    offset^2) - the private cost 0.01 |a|^2; the team reward is their sum. Episodes end on the time limit (truncated, with the last observation).
     """
 
     dt = 0.1
@@ -64,20 +64,19 @@ class LinePlatoon:
     def default_actions(self) -> torch.Tensor:
         return torch.zeros(self.num_envs, self.num_agents, self.action_dim)
 
-    def coalition_values(self, actions: torch.Tensor, coalitions: torch.Tensor) -> torch.Tensor:
-        mixed = torch.where(coalitions.unsqueeze(-1), actions.unsqueeze(1), self.default_actions().unsqueeze(1))
-        z = self._next(self.z.unsqueeze(1).expand(-1, coalitions.shape[1], -1, -1), mixed)
-        return self._local_reward(z).sum(-1)
-
     def step(self, actions: torch.Tensor) -> StepResult:
         self.z = self._next(self.z, actions)
-        reward = self._local_reward(self.z)
+        private = 0.01 * (actions ** 2).sum(-1)
+        reward = self._local_reward(self.z) - private
         self.t += 1
         done = self.t >= self.horizon
         info = {"collisions": (self.z[..., 2].abs() > 1.5).any(-1).float(),
                 "final_steps": torch.full((self.num_envs,), 40.0),
-                "spacing_error": self.z[..., 0].abs().mean(-1)}
+                "spacing_error": self.z[..., 0].abs().mean(-1),
+                "private_cost": private, "terminated": torch.zeros_like(done), "truncated": done}
         if done.any():
+            final = self._observe()
+            info["final_obs"], info["final_state"] = final.obs, final.state
             self.z[done] = self._fresh(int(done.sum()))
             self.t[done] = 0
         o = self._observe()
@@ -86,39 +85,35 @@ class LinePlatoon:
 
 def small_args(**kw) -> ppo.Args:
     base = dict(scenario="line", algorithm="marlcc", seed=3, num_envs=16, num_steps=40, total_env_steps=16 * 40 * 12,
-                update_epochs=4, num_minibatches=4, learning_rate=1e-3, anneal_lr=False, shapley_samples=16)
+                update_epochs=4, num_minibatches=4, learning_rate=1e-3, anneal_lr=False, shapley_samples=16,
+                init_log_std=-1.0)  # LinePlatoon charges no jerk: wider exploration than the fleet's default
     base.update(kw)
     return ppo.Args(**base)
 
 
-def test_the_fake_env_coalition_values_match_the_step():
+@pytest.mark.parametrize("algorithm", ["marlcc", "mappo", "ippo"])
+def test_reward_streams_by_algorithm(algorithm):
     env = LinePlatoon(num_envs=4, num_agents=3)
-    env.reset(seed=1)
-    actions = torch.randn(4, 3, 2)
-    full = torch.ones(4, 1, 3, dtype=torch.bool)
-    expected = env.coalition_values(actions, full)[:, 0]
-    assert torch.allclose(env.step(actions).team_reward, expected)
-
-
-@pytest.mark.parametrize("algorithm, kw", [
-    ("marlcc", {}), ("mappo", {}), ("ippo", {}), ("marlcc", {"no_shapley": True}),
-])
-def test_agent_rewards_by_algorithm(algorithm, kw):
-    env = LinePlatoon(num_envs=4, num_agents=3)
-    learner = ppo.Learner(small_args(algorithm=algorithm, num_envs=4, **kw), env=env)
-    actions = torch.rand(4, 3, 2) * 2 - 1
-    mask = env.learning_mask
-    credit = None if (algorithm != "marlcc" or kw) else learner.shapley_credit(actions, mask)
-    result = env.step(actions)
-    r = learner.agent_rewards(result, mask, credit)
+    learner = ppo.Learner(small_args(algorithm=algorithm, num_envs=4), env=env)
+    result = env.step(torch.rand(4, 3, 2) * 2 - 1)
+    r = learner.reward_streams(result, env.learning_mask)
     if algorithm == "ippo":
-        assert torch.equal(r, result.reward)
+        assert torch.equal(r[..., 0], result.reward)
     elif algorithm == "mappo":
-        assert torch.equal(r, result.team_reward.unsqueeze(1).expand(4, 3))
-    else:  # the Shapley credits, or the equal split, sum to the team reward
-        assert torch.allclose(r.sum(1), result.team_reward, atol=1e-5)
-        if not kw:
-            assert not torch.allclose(r, result.team_reward.unsqueeze(1).expand(4, 3) / 3, atol=1e-3)
+        assert torch.equal(r[..., 0], result.team_reward.unsqueeze(1).expand(4, 3))
+    else:  # the team task (private costs taken out) and each agent's own cost, on the team reward's scale
+        private = result.info["private_cost"]
+        assert r.shape == (4, 3, 2)
+        assert torch.allclose(r[..., 1], -private / 3)
+        assert torch.allclose(r[..., 0] + r[..., 1].sum(-1, keepdim=True), result.team_reward.unsqueeze(1))
+
+
+def test_a_human_pays_no_private_cost_to_the_learners():
+    env = LinePlatoon(num_envs=2, num_agents=3)
+    learner = ppo.Learner(small_args(num_envs=2), env=env)
+    mask = torch.tensor([[True, False, True], [True, True, True]])
+    r = learner.reward_streams(env.step(torch.ones(2, 3, 2)), mask)
+    assert r[0, 1, 1] == 0.0 and r[0, 0, 1] < 0.0
 
 
 def test_gae_matches_a_hand_computation():
@@ -134,6 +129,129 @@ def test_gae_matches_a_hand_computation():
     expected = torch.tensor([d0 + g * lam * d1, d1, d2]).view(3, 1, 1)
     assert torch.allclose(adv, expected)
     assert torch.allclose(ret, expected + values)
+    # a time limit at t = 1 bootstraps from the last observation's value (0.7), still without carry
+    bootstrap = torch.tensor([0.0, 0.7, 0.0]).view(3, 1, 1)
+    adv, _ = ppo.compute_gae(rewards, values, dones, next_value, g, lam, bootstrap)
+    d1 = 2.0 + g * 0.7 - 0.4
+    assert torch.allclose(adv, torch.tensor([d0 + g * lam * d1, d1, d2]).view(3, 1, 1))
+
+
+def test_gae_with_value_streams_is_per_stream():
+    rewards = torch.randn(5, 2, 3, 2)
+    values = torch.randn(5, 2, 3, 2)
+    dones = torch.zeros(5, 2)
+    dones[2, 1] = 1.0
+    nxt = torch.randn(2, 3, 2)
+    adv, _ = ppo.compute_gae(rewards, values, dones, nxt, 0.9, 0.8)
+    for h in range(2):
+        ref, _ = ppo.compute_gae(rewards[..., h], values[..., h], dones, nxt[..., h], 0.9, 0.8)
+        assert torch.allclose(adv[..., h], ref)
+
+
+def test_truncation_bootstraps_from_the_true_last_observation():
+    """The learner's bootstrap at a time limit is the value of info['final_obs'], not of the next episode."""
+    env = LinePlatoon(num_envs=2, num_agents=3, seed=4)
+    learner = ppo.Learner(small_args(num_envs=2, num_steps=env.horizon, total_env_steps=2 * 40 * 2), env=env)
+    rollout, _ = learner.collect()
+    last = rollout.dones.nonzero()
+    assert last.shape[0] == 2 and (last[:, 0] == env.horizon - 1).all()
+    assert rollout.bootstrap[-1].abs().sum() > 0 and rollout.bootstrap[:-1].abs().sum() == 0
+    assert not torch.allclose(rollout.bootstrap[-1], learner.agent.value(learner._next.state, learner._next.obs))
+
+
+def test_the_value_normalizer_keeps_the_critics_values_and_clipping_sees_one_scale():
+    """After the return statistics move (PopArt), the denormalized values are unchanged and the critic's
+    normalized output equals the old values re-normalized: value clipping then clips no sample at once."""
+    torch.manual_seed(0)
+    agent = ppo.Agent(6, 12, 2, heads=2)
+    state, obs = torch.randn(64, 12), torch.randn(64, 3, 6)
+    before = agent.value(state, obs)
+    agent.update_value_norm(torch.randn(500, 2) * torch.tensor([50.0, 0.1]) + torch.tensor([100.0, -3.0]))
+    assert torch.allclose(agent.value(state, obs), before, rtol=1e-4, atol=1e-3)
+    renormalized = agent.value_norm(before)
+    assert torch.allclose(agent.critic(state, obs), renormalized, atol=1e-4)
+
+
+def test_the_value_loss_is_not_clipped_away_in_training():
+    learner = ppo.Learner(small_args(algorithm="mappo"), env=LinePlatoon(seed=7))
+    first = [learner.iterate()["value_clipfrac_first"] for _ in range(3)]
+    assert max(first) < 0.01, first  # before the fix, 82-98 % of the first minibatch was clipped out
+
+
+def test_marlcc_credits_add_up_to_the_team_advantage():
+    """Shapley credits plus the equally split residual sum to the team-task advantage; the private advantages
+    come on top; human agents (mask False) get nothing."""
+    env = LinePlatoon(num_envs=8, num_agents=3, seed=1)
+    env.learning_mask[:, 2] = False
+    learner = ppo.Learner(small_args(num_envs=8, num_steps=20, total_env_steps=8 * 20 * 10), env=env)
+    for _ in range(3):
+        learner.iterate()
+    rollout, nxt = learner.collect()
+    adv_h, _ = ppo.compute_gae(rollout.rewards, rollout.values, rollout.dones, nxt, 0.99, 0.95, rollout.bootstrap)
+    out, stats = learner.advantages(rollout, adv_h)
+    mask = rollout.mask
+    task = (adv_h[..., 0] * mask).sum(-1) / mask.sum(-1)
+    team = ((out - adv_h[..., 1]) * mask).sum(-1)
+    assert torch.allclose(team, task, atol=1e-4)
+    phi = learner.shapley_credit(rollout)
+    assert (phi[..., 2] == 0).all() and phi[..., :2].abs().mean() > 0
+    assert "q_loss" in stats and math.isfinite(stats["credit_explained_variance"])
+
+
+class DelayedPayoff:
+    """A hand-made game: agent 0's action pays the team 8 steps later (+a_0), agent 1's action is ignored,
+    and there is nothing else to learn. The credit of agent 0's positive deviations must be positive."""
+
+    def __init__(self, num_envs: int = 32, delay: int = 8, seed: int = 0) -> None:
+        self.num_envs, self.num_agents, self.obs_dim, self.action_dim = num_envs, 2, 3, 2
+        self.state_dim, self.delay, self.horizon = 2, delay, 30
+        self.action_scale = torch.ones(2)
+        self.learning_mask = torch.ones(num_envs, 2, dtype=torch.bool)
+        self.gen = torch.Generator().manual_seed(seed)
+        self.pending = torch.zeros(num_envs, delay)
+        self.t = torch.zeros(num_envs, dtype=torch.long)
+
+    def _observe(self) -> Observation:
+        frac = (self.t.float() / self.horizon).view(-1, 1, 1).expand(-1, 2, 1)
+        obs = torch.cat([frac, torch.zeros(self.num_envs, 2, 2)], -1)
+        return Observation(obs, torch.stack([self.t.float() / self.horizon, self.pending.sum(-1)], -1))
+
+    def reset(self, seed: int | None = None) -> Observation:
+        self.pending.zero_()
+        self.t.zero_()
+        return self._observe()
+
+    def step(self, actions: torch.Tensor) -> StepResult:
+        paid = self.pending[:, 0].clone()
+        self.pending = torch.cat([self.pending[:, 1:], actions[:, 0, :1]], 1)
+        self.t += 1
+        done = self.t >= self.horizon
+        reward = paid.unsqueeze(1).expand(-1, 2) / 2
+        info = {"collisions": torch.zeros(self.num_envs), "truncated": done, "terminated": torch.zeros_like(done)}
+        if done.any():
+            final = self._observe()
+            info["final_obs"], info["final_state"] = final.obs, final.state
+            self.pending[done] = 0.0
+            self.t[done] = 0
+        o = self._observe()
+        return StepResult(o.obs, o.state, reward, paid, done, info)
+
+
+def test_shapley_credit_finds_an_action_that_pays_off_steps_later():
+    torch.manual_seed(0)
+    env = DelayedPayoff()
+    args = small_args(num_envs=32, num_steps=30, total_env_steps=32 * 30 * 40, learning_rate=0.0,
+                      init_log_std=-1.0, q_epochs=8, gamma=0.99, gae_lambda=0.95, target_kl=None)
+    learner = ppo.Learner(args, env=env)
+    for _ in range(15):  # the policy stays put (lr 0): only the action-value critic learns
+        learner.iterate()
+    rollout, _ = learner.collect()
+    phi = learner.shapley_credit(rollout)
+    deviation = (rollout.actions - rollout.means).clamp(-1, 1)[..., 0]  # the sampled actions' deviations
+    corr0 = torch.corrcoef(torch.stack([phi[..., 0].flatten(), deviation[..., 0].flatten()]))[0, 1]
+    assert corr0 > 0.5, corr0
+    assert phi[..., 0][deviation[..., 0] > 0.2].mean() > 0
+    assert phi[..., 1].abs().mean() < 0.3 * phi[..., 0].abs().mean()
 
 
 def test_running_norm_matches_batch_statistics():
@@ -169,16 +287,22 @@ def test_checkpoint_resume_continues_identically():
 
 
 @pytest.mark.parametrize("algorithm", ["marlcc", "mappo"])
-def test_short_training_improves_the_return(algorithm):
+def test_short_training_improves_the_deterministic_return(algorithm):
+    """Fixed seed: the deterministic policy's evaluation return (not the noisy training return) improves."""
     torch.set_num_threads(1)
     learner = ppo.Learner(small_args(algorithm=algorithm), env=LinePlatoon(seed=7))
-    returns = []
+
+    def evaluation_return() -> float:
+        policy = evaluate.actor_policy(learner.agent.actor, learner.env.action_scale)
+        episodes = evaluate.run_episodes(LinePlatoon(num_envs=8, seed=11), policy, episodes=8, seed=123)
+        return sum(ep["return"] for ep in episodes) / len(episodes)
+
+    first = evaluation_return()
     while not learner.done:
         stats = learner.iterate()
-        returns.append(stats["episode_return"])
         assert math.isfinite(stats["policy_loss"]) and math.isfinite(stats["value_loss"])
-    first, last = sum(returns[:2]) / 2, sum(returns[-2:]) / 2
-    assert last > first + 0.25 * abs(first), returns
+    last = evaluation_return()
+    assert last > first + 0.25 * abs(first), (first, last)
 
 
 def test_evaluation_metrics_follow_the_episode():
@@ -243,6 +367,14 @@ def test_cli_train_resume_export_evaluate(tmp_path, capsys):
     onnx_path = tmp_path / "policy.onnx"
     assert cli.main(["export", "--checkpoint", str(run / "checkpoint.pt"), "--out", str(onnx_path),
                      "--check", "1000"]) == 0
+    import onnx
+
+    from marlcc.shared import policy_meta
+
+    meta = {p.key: p.value for p in onnx.load(str(onnx_path)).metadata_props}
+    training = json.loads(meta[policy_meta.TRAINING])
+    assert training["pretraining"] == "none" and training["init_from"] == "none"
+    assert training["frames"] == 128 and training["algorithm"] == "marlcc" and training["credit"].startswith("shapley")
     report_path = tmp_path / "eval.json"
     assert cli.main(["evaluate", "--onnx", str(onnx_path), "--episodes", "2", "--num-envs", "2",
                      "--env", "horizon_s=1.0", "--json", str(report_path)]) == 0
@@ -309,3 +441,17 @@ def test_init_from_starts_a_new_run_from_a_checkpoints_networks():
     ckpt["dims"] = {**ckpt["dims"], "obs": ckpt["dims"]["obs"] + 1}
     with pytest.raises(ValueError, match="do not fit"):
         tuned.init_from(ckpt)
+
+
+def test_the_stored_mask_is_the_mask_of_its_own_step_across_resets():
+    """The env updates its learning mask in place on resets: each stored step keeps its own (humans are False)."""
+    torch.set_num_threads(1)
+    args = small_args(scenario="testbed", algorithm="mappo", num_envs=4, num_steps=45, total_env_steps=4 * 45,
+                      env_kwargs={"human_fraction": 0.4, "horizon_s": 1.0})
+    learner = ppo.Learner(args)
+    rollout, _ = learner.collect()
+    assert rollout.dones.sum() >= 8  # two resets of every env within the rollout
+    n = learner.env.num_agents
+    human = rollout.state[..., :-1].reshape(*rollout.state.shape[:2], n, -1)[..., 7] > 0.5  # global_state layout
+    assert torch.equal(rollout.mask, ~human)
+    assert not all(torch.equal(rollout.mask[t], rollout.mask[0]) for t in range(45))  # the humans changed

@@ -67,6 +67,8 @@ def _add_args_options(parser: argparse.ArgumentParser) -> None:
             parser.add_argument(flag, dest=f.name, action="store_true", default=default, help=help_)
         elif isinstance(default, bool):
             parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=default, help=help_)
+        elif isinstance(default, tuple):  # e.g. --log-std-bounds -5 0, --q-hidden 256 256
+            parser.add_argument(flag, dest=f.name, type=type(default[0]), nargs="+", default=default, help=help_)
         elif default is None:  # optional fields: their annotation names the type
             kind = {"target_kl": float, "num_agents": int, "pretrain_controller": str}[f.name]
             parser.add_argument(flag, dest=f.name, type=kind, default=None, help=help_)
@@ -147,7 +149,9 @@ def build_parser() -> argparse.ArgumentParser:
 # -- train ------------------------------------------------------------------------------------------
 CSV_FIELDS = ("iteration", "global_step", "wall_s", "episode_return", "episodes", "episode_collisions",
               "mean_step_reward", "policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac",
-              "explained_variance", "frames_per_s", "rollout_s", "update_s", "credit_s", "learning_rate", "bc_loss")
+              "explained_variance", "explained_variance_private", "value_clipfrac", "value_clipfrac_first", "policy_std", "early_stop",
+              "credit_explained_variance", "credit_abs_mean", "q_loss", "episode_length", "frames_per_s", "rollout_s",
+              "update_s", "credit_s", "learning_rate", "bc_loss")
 
 
 RESUMABLE_CHANGES = ("total_env_steps", "torch_threads")
@@ -205,7 +209,7 @@ def cmd_train(ns: argparse.Namespace, out: TextIO = sys.stderr) -> int:
         wall_offset = ckpt.get("wall_s", 0.0)
         print(f"resumed {ckpt_path} at iteration {learner.iteration}", file=out)
     elif ns.init_from is not None:
-        learner.init_from(torch.load(ns.init_from, weights_only=False))
+        learner.init_from(torch.load(ns.init_from, weights_only=False), source=str(ns.init_from))
         print(f"fine-tuning from {ns.init_from}", file=out)
     (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2))
     writer = None
@@ -303,7 +307,9 @@ def cmd_export(ns: argparse.Namespace) -> int:
 
     # ppo.make_env always trains with the simulator's lane-keeping assist on (SimConfig default)
     interface = PolicyInterface("raw" if a.no_dgc else "virtual_control", "raw" if a.no_belief else "belief", True)
-    path = export.export_actor(actor, ns.out, a.scenario, label, ckpt["action_scale"], interface=interface)
+    training = ckpt.get("provenance") or {"algorithm": a.algorithm, "note": "checkpoint written before provenance"}
+    path = export.export_actor(actor, ns.out, a.scenario, label, ckpt["action_scale"], interface=interface,
+                               training=training)
     print(f"wrote {path} ({path.stat().st_size:,} bytes)")
     if ns.check:
         dev = export.max_deviation(actor, path, count=ns.check)

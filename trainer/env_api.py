@@ -34,7 +34,12 @@ class StepResult:
     done: torch.Tensor
     """[E] bool: episode ended (horizon, or a terminal collision); the env has been reset."""
     info: dict[str, torch.Tensor] = field(default_factory=dict)
-    """Per-step metrics: at least `collisions` [E], and episode summaries under `final_*` where done."""
+    """Per-step metrics: at least `collisions` [E], and episode summaries under `final_*` where done.
+    Optional, used by the learners where present: `private_cost` [E, N] (the part of `reward` that depends
+    on the agent's own action alone: jerk and fuel, >= 0), `terminated` / `truncated` [E] bool (done split
+    into a terminal event and the time limit), and, on a step where some env is done, `final_obs`
+    [E, N, obs_dim] and `final_state` [E, state_dim]: the last observation of the ended episodes (rows of
+    envs not done are meaningless). Without them a done is treated as terminal."""
 
 
 class VecEnv(Protocol):

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import pathlib
 import subprocess
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import onnx
@@ -47,14 +47,17 @@ def source_commit(repo: pathlib.Path | None = None) -> str:
 
 
 def metadata(scenario: str, algorithm: str, action_scale: Sequence[float], commit: str,
-             interface: policy_meta.PolicyInterface = policy_meta.VEHICLE_INTERFACE) -> dict[str, str]:
-    return policy_meta.make_metadata(scenario, algorithm, list(action_scale), commit, interface)
+             interface: policy_meta.PolicyInterface = policy_meta.VEHICLE_INTERFACE,
+             training: Mapping[str, object] | None = None) -> dict[str, str]:
+    return policy_meta.make_metadata(scenario, algorithm, list(action_scale), commit, interface, training=training)
 
 
 def export_actor(actor: nn.Module, path: str | pathlib.Path, scenario: str, algorithm: str,
                  action_scale: Sequence[float], commit: str | None = None,
-                 interface: policy_meta.PolicyInterface = policy_meta.VEHICLE_INTERFACE) -> pathlib.Path:
-    """Write the deterministic actor to one ONNX file with the policy metadata; returns the path."""
+                 interface: policy_meta.PolicyInterface = policy_meta.VEHICLE_INTERFACE,
+                 training: Mapping[str, object] | None = None) -> pathlib.Path:
+    """Write the deterministic actor to one ONNX file with the policy metadata (and, when given, how it was
+    trained: `policy_meta.TRAINING`); returns the path."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     obs_dim = LAYOUT.size
@@ -68,7 +71,8 @@ def export_actor(actor: nn.Module, path: str | pathlib.Path, scenario: str, algo
         output_names=[policy_meta.OUTPUT_NAME], dynamic_shapes={"obs": {0: torch.export.Dim("batch")}},
     )
     model = program.model_proto
-    props = metadata(scenario, algorithm, action_scale, commit if commit is not None else source_commit(), interface)
+    props = metadata(scenario, algorithm, action_scale, commit if commit is not None else source_commit(), interface,
+                     training)
     del model.metadata_props[:]
     for key, value in props.items():
         model.metadata_props.add(key=key, value=value)

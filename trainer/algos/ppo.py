@@ -2,21 +2,34 @@
 
 Reads top to bottom in the order it runs (after CleanRL's ppo_continuous_action.py):
 `Args` -> `make_env` -> `Agent` (shared-parameter Gaussian actor on the local observation, with
-its observation normalization inside, + a centralized critic on the global state) -> `Learner`
-(`iterate()` = one rollout of `num_steps` vector steps and one clipped PPO update).
+its observation normalization inside, a centralized critic on the global state, and for MARL-CC a
+centralized action-value critic) -> `Learner` (`iterate()` = one rollout of `num_steps` vector steps
+and one clipped PPO update).
 
-The algorithms differ only in each agent's learning signal:
+The algorithms differ only in each agent's advantage (T: the team reward, T_task: the team reward
+without the learners' private costs, p_i: agent i's own jerk and fuel cost, n: learners in the env):
 
-| algorithm | reward of agent i at a step                                                      |
-| --------- | -------------------------------------------------------------------------------- |
-| marlcc    | Shapley credit phi_i of the team reward + v(empty)/n (the credits then sum to it) |
-| mappo     | the team reward, shared by every agent                                            |
-| ippo      | the agent's local reward                                                          |
+| algorithm  | value streams (critic heads)      | advantage of agent i                                           |
+| ---------- | --------------------------------- | -------------------------------------------------------------- |
+| marlcc     | T_task (shared), -p_i / N (own)    | phi_i + (A_task - sum_j phi_j) / n + A_private_i               |
+| marlcc --no-shapley | the same                  | A_task / n + A_private_i                                       |
+| mappo      | T (shared)                        | A_team                                                         |
+| ippo       | agent i's local reward             | A_local_i                                                      |
 
-`--no-shapley` (marlcc only) splits the team reward equally instead of by Shapley credit;
-`--no-belief` and `--no-dgc` are passed to the simulator (raw measurements instead of beliefs;
-raw accel/curvature instead of the feedback-linearized virtual control). Human-driven agents
-(`learning_mask` False) are left out of every loss.
+phi_i is agent i's Shapley value in the game v(S) = Q(s, a_S, mu_-S) - Q(s, mu) of the centralized
+action-value critic: the team's expected return (the advantage over the policy's mean action) had
+only the agents in S taken their sampled actions and everyone else their deterministic action (Shapley
+Q-values, after SQDDPG / SHAQ). The coalitions are batched critic evaluations (exact for small N, Monte
+Carlo with K permutations, or neighbourhood-factorised). The critic is fitted to the GAE team-task
+advantages of earlier iterations before it scores this one (held out, so it cannot fit this rollout's
+noise); the part of the sampled team advantage it does not explain is split equally, so the advantages
+of the agents sum to the team's. The private costs depend on the agent's own action alone and are paid
+to it directly.
+
+Episodes are episodic: a collision ends the return (no bootstrap), the time limit bootstraps from the
+value of the true last observation (`info["final_obs"]`). `--no-belief` and `--no-dgc` are passed to
+the simulator. Human-driven agents (`learning_mask` False) are left out of every loss and are dummy
+players of the coalition game.
 """
 
 from __future__ import annotations
@@ -55,12 +68,14 @@ class Args:
     """Adam learning rate of actor and critic"""
     anneal_lr: bool = True
     """decay the learning rate linearly to zero over the budget"""
-    gamma: float = 0.99
-    """discount factor"""
+    gamma: float = 0.995
+    """discount factor; 0.995 at 20 Hz looks ~10 s ahead (0.99 sees ~5 s, too short for the ring's recovery
+    after the leader's dip)"""
     gae_lambda: float = 0.95
     """GAE lambda"""
-    continuing: bool = True
-    """bootstrap through episode ends into the reset state (one continuing task): ending early pays nothing"""
+    continuing: bool = False
+    """True: bootstrap through episode ends into the reset state (one continuing task). The default is episodic:
+    a collision ends the return, only the time limit bootstraps (a crash then costs all the reward it forgoes)"""
     num_minibatches: int = 4
     """minibatches per epoch (over all learning agents' samples)"""
     update_epochs: int = 4
@@ -68,17 +83,22 @@ class Args:
     clip_coef: float = 0.2
     """PPO ratio clip"""
     clip_value: bool = True
-    """clip the (normalized) value update to clip_coef around the old value"""
+    """clip the (normalized) value update to clip_coef around the old value (the value normalizer rescales the
+    critic's output layer when its statistics move, so old values and the critic stay in one scale)"""
     ent_coef: float = 0.0
     """entropy bonus coefficient"""
     vf_coef: float = 0.5
     """value loss coefficient"""
     max_grad_norm: float = 0.5
     """gradient clipping norm"""
-    target_kl: float | None = None
-    """stop the epochs of an iteration early above this approximate KL (None: never)"""
-    init_log_std: float = -0.5
-    """initial log standard deviation of the Gaussian policy (in [-1, 1] action units)"""
+    target_kl: float | None = 0.05
+    """stop the update of an iteration early once a minibatch's approximate KL exceeds this (None: never)"""
+    init_log_std: float = -2.3
+    """initial log standard deviation of the Gaussian policy in [-1, 1] action units; -2.3 is noise of ~0.1 of
+    the action range: feedback linearization makes the car's acceleration the action itself, and the reward
+    charges jerk, so larger noise makes standing still the best policy"""
+    log_std_bounds: tuple[float, float] = (-5.0, 0.0)
+    """the policy's log standard deviation is clamped to this range"""
     pretrain_controller: str | None = None
     """imitate this classical controller (cacc) before PPO, a safe starting policy (None: start from scratch)"""
     pretrain_steps: int = 400
@@ -92,8 +112,19 @@ class Args:
     (behaviour-cloning regularized PPO; 0: off; needs pretrain_controller)"""
     shapley_method: str = "auto"
     """auto, exact, mc or factorised (marlcc only)"""
-    shapley_samples: int = 100
-    """K, Monte Carlo permutations per env and step"""
+    shapley_samples: int = 16
+    """K, Monte Carlo permutations per sample (marlcc, method mc)"""
+    shapley_neighbourhood: int = 4
+    """M, the neighbourhood size (the agent included) of the factorised method"""
+    q_hidden: tuple[int, ...] = (256, 256)
+    """hidden layers of the centralized action-value critic (marlcc)"""
+    q_learning_rate: float = 1e-3
+    """Adam learning rate of the action-value critic"""
+    q_epochs: int = 4
+    """passes of the action-value critic's regression over each rollout"""
+    credit_residual: float = 1.0
+    """weight of the part of the sampled team advantage the action-value critic does not explain, split equally
+    (1: the advantages sum to the team's; 0: pure Shapley Q-value credit, as SQDDPG)"""
     no_shapley: bool = False
     """ablation: marlcc with the team reward split equally instead of by Shapley credit"""
     no_belief: bool = False
@@ -110,6 +141,12 @@ class Args:
     """torch device"""
 
     def __post_init__(self) -> None:
+        self.log_std_bounds = tuple(float(x) for x in self.log_std_bounds)
+        self.q_hidden = tuple(int(x) for x in self.q_hidden)
+        if len(self.log_std_bounds) != 2 or self.log_std_bounds[0] >= self.log_std_bounds[1]:
+            raise ValueError(f"log_std_bounds must be (low, high) with low < high, got {self.log_std_bounds}")
+        if self.shapley_neighbourhood < 1:
+            raise ValueError(f"shapley_neighbourhood must be >= 1, got {self.shapley_neighbourhood}")
         if self.algorithm not in ALGORITHMS:
             raise ValueError(f"algorithm {self.algorithm!r}: choose one of {ALGORITHMS}")
         if self.no_shapley and self.algorithm != "marlcc":
@@ -205,11 +242,13 @@ def mlp(inputs: int, outputs: int, out_std: float, hidden: tuple[int, ...] = (25
 class Actor(nn.Module):
     """Decentralized Gaussian actor: local observation -> action in [-1, 1] (times action_scale = physical)."""
 
-    def __init__(self, obs_dim: int, action_dim: int, init_log_std: float = -0.5) -> None:
+    def __init__(self, obs_dim: int, action_dim: int, init_log_std: float = -2.3,
+                 log_std_bounds: tuple[float, float] = (-5.0, 0.0)) -> None:
         super().__init__()
         self.obs_norm = RunningNorm(obs_dim)
         self.net = mlp(obs_dim, action_dim, out_std=0.01)
         self.log_std = nn.Parameter(torch.full((action_dim,), init_log_std))
+        self.log_std_bounds = tuple(log_std_bounds)
 
     def mean(self, obs: torch.Tensor) -> torch.Tensor:
         return torch.tanh(self.net(self.obs_norm(obs)))
@@ -220,36 +259,81 @@ class Actor(nn.Module):
 
     def dist(self, obs: torch.Tensor) -> torch.distributions.Normal:
         mean = self.mean(obs)
-        return torch.distributions.Normal(mean, self.log_std.exp().expand_as(mean))
+        std = self.log_std.clamp(*self.log_std_bounds).exp()
+        return torch.distributions.Normal(mean, std.expand_as(mean))
 
 
 class Critic(nn.Module):
-    """Centralized critic (training only): global state + the agent's own observation -> its value."""
+    """Centralized critic (training only): global state + the agent's own observation -> its values, one per
+    value stream (`heads`)."""
 
-    def __init__(self, state_dim: int, obs_dim: int) -> None:
+    def __init__(self, state_dim: int, obs_dim: int, heads: int = 1) -> None:
         super().__init__()
         self.state_norm = RunningNorm(state_dim)
         self.obs_norm = RunningNorm(obs_dim)
-        self.net = mlp(state_dim + obs_dim, 1, out_std=1.0)
+        self.net = mlp(state_dim + obs_dim, heads, out_std=1.0)
 
     def forward(self, state: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
-        """state [..., S], obs [..., N, O] -> normalized values [..., N]."""
+        """state [..., S], obs [..., N, O] -> normalized values [..., N, heads]."""
         s = self.state_norm(state).unsqueeze(-2).expand(*obs.shape[:-1], -1)
-        return self.net(torch.cat([s, self.obs_norm(obs)], -1)).squeeze(-1)
+        return self.net(torch.cat([s, self.obs_norm(obs)], -1))
+
+    @property
+    def head(self) -> nn.Linear:
+        return self.net[-1]
+
+
+class ActionCritic(nn.Module):
+    """Centralized action-value critic of MARL-CC (training only): the team-task advantage of a joint action,
+    A(s, a) = Q(s, a) - V(s), in units of `scale`. Agents that do not learn enter with a zero action."""
+
+    def __init__(self, state_dim: int, num_agents: int, action_dim: int, hidden: tuple[int, ...] = (256, 256)
+                 ) -> None:
+        super().__init__()
+        self.state_norm = RunningNorm(state_dim)
+        self.scale = RunningNorm(1, clip=math.inf)
+        """running statistics of the advantage targets (only their spread is used)"""
+        self.net = mlp(state_dim + num_agents * action_dim, 1, out_std=0.01, hidden=tuple(hidden))
+
+    def forward(self, state: torch.Tensor, joint: torch.Tensor) -> torch.Tensor:
+        """state [..., S], joint actions [..., N, A] -> normalized advantage [...]."""
+        x = torch.cat([self.state_norm(state), joint.flatten(-2)], -1)
+        return self.net(x).squeeze(-1)
+
+    def advantage(self, state: torch.Tensor, joint: torch.Tensor) -> torch.Tensor:
+        """The advantage in reward units."""
+        return self(state, joint) * torch.sqrt(self.scale.var + 1e-8).float()
 
 
 class Agent(nn.Module):
-    """Shared-parameter actor, centralized critic and the value normalizer (MAPPO's ValueNorm)."""
+    """Shared-parameter actor, centralized critic with its value normalizer (MAPPO's ValueNorm, kept
+    output-preserving as in PopArt), and MARL-CC's action-value critic (None for the other algorithms)."""
 
-    def __init__(self, obs_dim: int, state_dim: int, action_dim: int, init_log_std: float = -0.5) -> None:
+    def __init__(self, obs_dim: int, state_dim: int, action_dim: int, init_log_std: float = -2.3,
+                 heads: int = 1, log_std_bounds: tuple[float, float] = (-5.0, 0.0),
+                 action_critic: ActionCritic | None = None) -> None:
         super().__init__()
-        self.actor = Actor(obs_dim, action_dim, init_log_std)
-        self.critic = Critic(state_dim, obs_dim)
-        self.value_norm = RunningNorm(1, clip=math.inf)
+        self.actor = Actor(obs_dim, action_dim, init_log_std, log_std_bounds)
+        self.critic = Critic(state_dim, obs_dim, heads)
+        self.value_norm = RunningNorm(heads, clip=math.inf)
+        self.action_critic = action_critic
 
     def value(self, state: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
-        """Denormalized values [..., N]."""
-        return self.value_norm.denormalize(self.critic(state, obs).unsqueeze(-1)).squeeze(-1)
+        """Denormalized values [..., N, heads]."""
+        return self.value_norm.denormalize(self.critic(state, obs))
+
+    @torch.no_grad()
+    def update_value_norm(self, returns: torch.Tensor) -> None:
+        """Move the value normalizer's statistics to include `returns` [B, heads] and rescale the critic's output
+        layer so that its denormalized values are unchanged (PopArt's 'preserving outputs'): stored old values,
+        re-normalized with the new statistics, then equal what the critic outputs, and value clipping around
+        them clips only real updates."""
+        norm, head = self.value_norm, self.critic.head
+        old_std, old_mean = torch.sqrt(norm.var + 1e-8), norm.mean.clone()
+        norm.update(returns)
+        new_std, new_mean = torch.sqrt(norm.var + 1e-8), norm.mean
+        head.weight.mul_((old_std / new_std).float().unsqueeze(-1))
+        head.bias.copy_(((old_std * head.bias.double() + old_mean - new_mean) / new_std).float())
 
 
 @dataclass
@@ -261,28 +345,65 @@ class Rollout:
     """[T, E, S]"""
     actions: torch.Tensor
     """[T, E, N, A] the sampled (unclipped) actions in [-1, 1] units"""
+    means: torch.Tensor
+    """[T, E, N, A] the actor's mean actions (the default actions of the coalition game)"""
     logprobs: torch.Tensor
     rewards: torch.Tensor
+    """[T, E, N, H] one reward per value stream"""
     dones: torch.Tensor
-    """[T, E] float: the episode ended at this step"""
+    """[T, E] float: the episode ended at this step (no advantage is carried across it)"""
+    bootstrap: torch.Tensor
+    """[T, E, N, H] where done: the value the step bootstraps from (the true last observation's value on a time
+    limit, 0 on a terminal event)"""
     values: torch.Tensor
+    """[T, E, N, H] denormalized values at collection"""
     mask: torch.Tensor
-    """[T, E, N] bool: learning agents"""
+    """[T, E, N] bool: learning agents at this step (a copy: the env updates its mask in place on resets)"""
+    hoods: torch.Tensor | None = None
+    """[T, E, N, M] neighbourhoods of the factorised credit, else None"""
 
 
 def compute_gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor, next_value: torch.Tensor,
-                gamma: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Generalized advantage estimation over [T, E, N]; dones [T, E] (1 = the episode ended at t)."""
+                gamma: float, lam: float, bootstrap: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Generalized advantage estimation over [T, E, N, ...]; dones [T, E] (1 = the episode ended at t).
+
+    At a done step the value after it is `bootstrap[t]` (None: 0, a terminal end); elsewhere values[t + 1]
+    (next_value after the last step). No advantage is carried across a done step.
+    """
     T = rewards.shape[0]
+    extra = (1,) * (rewards.dim() - 2)
     advantages = torch.zeros_like(rewards)
     last = torch.zeros_like(next_value)
     for t in reversed(range(T)):
-        nonterminal = (1.0 - dones[t]).unsqueeze(-1)
+        done = dones[t].view(*dones.shape[1:], *extra)
         following = next_value if t == T - 1 else values[t + 1]
-        delta = rewards[t] + gamma * following * nonterminal - values[t]
-        last = delta + gamma * lam * nonterminal * last
+        after_end = torch.zeros_like(following) if bootstrap is None else bootstrap[t]
+        following = torch.where(done > 0, after_end, following)
+        delta = rewards[t] + gamma * following - values[t]
+        last = delta + gamma * lam * (1.0 - done) * last
         advantages[t] = last
     return advantages, advantages + values
+
+
+def joint_actions(actions: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """[..., N, A] the actions the env applies (clamped to [-1, 1]), zero for agents that do not learn."""
+    return torch.where(mask.unsqueeze(-1), actions.clamp(-1.0, 1.0), torch.zeros_like(actions))
+
+
+def coalition_advantages(critic: ActionCritic, state: torch.Tensor, actions: torch.Tensor, means: torch.Tensor,
+                         mask: torch.Tensor, coalitions: torch.Tensor, chunk: int = 512) -> torch.Tensor:
+    """v(S) = A(s, a_S, mu_-S) - A(s, mu) for every coalition: [B, C] from state [B, S], actions and means
+    [B, N, A], mask [B, N] and coalitions [B, C, N] bool, in batched critic evaluations of `chunk` samples."""
+    out = []
+    for lo in range(0, state.shape[0], chunk):
+        sl = slice(lo, lo + chunk)
+        a, mu = joint_actions(actions[sl], mask[sl]), joint_actions(means[sl], mask[sl])
+        joint = torch.where(coalitions[sl].unsqueeze(-1), a.unsqueeze(1), mu.unsqueeze(1))  # [b, C, N, A]
+        s = state[sl].unsqueeze(1).expand(-1, joint.shape[1], -1)
+        value = critic.advantage(s, joint)
+        out.append(value - critic.advantage(state[sl], mu).unsqueeze(1))
+    return torch.cat(out)
 
 
 class Learner:
@@ -296,8 +417,14 @@ class Learner:
         self.device = torch.device(args.device)
         self.env = env if env is not None else make_env(args)
         e = self.env
-        self.agent = Agent(e.obs_dim, e.state_dim, e.action_dim, args.init_log_std).to(self.device)
-        self.optimizer = torch.optim.Adam(self.agent.parameters(), lr=args.learning_rate, eps=1e-5)
+        action_critic = (ActionCritic(e.state_dim, e.num_agents, e.action_dim, args.q_hidden)
+                         if self.uses_shapley else None)
+        self.agent = Agent(e.obs_dim, e.state_dim, e.action_dim, args.init_log_std, self.num_heads,
+                           args.log_std_bounds, action_critic).to(self.device)
+        ppo_params = [p for n, p in self.agent.named_parameters() if not n.startswith("action_critic.")]
+        self.optimizer = torch.optim.Adam(ppo_params, lr=args.learning_rate, eps=1e-5)
+        self.q_optimizer = (torch.optim.Adam(action_critic.parameters(), lr=args.q_learning_rate, eps=1e-5)
+                            if action_critic is not None else None)
         self.generator = torch.Generator(device=self.device).manual_seed(args.seed + 1)
         self.iteration = 0
         self.global_step = 0
@@ -309,67 +436,136 @@ class Learner:
         self._next = e.reset(seed=args.seed)
         self._credit_seconds = 0.0
         self.pretrained = False
+        self.init_source = "none"
+
+    @property
+    def uses_shapley(self) -> bool:
+        return self.args.algorithm == "marlcc" and not self.args.no_shapley
+
+    @property
+    def num_heads(self) -> int:
+        """Value streams: MARL-CC learns the team task and the agent's private cost apart."""
+        return 2 if self.args.algorithm == "marlcc" else 1
 
     # -- the learning signal ------------------------------------------------------------------------
-    def agent_rewards(self, result: StepResult, mask: torch.Tensor, credit: torch.Tensor | None) -> torch.Tensor:
-        """[E, N] the reward each agent learns from (see the table at the top)."""
+    def reward_streams(self, result: StepResult, mask: torch.Tensor) -> torch.Tensor:
+        """[E, N, H] the rewards of the value streams (see the table at the top); mask [E, N]: the learners of
+        the step (before the env's resets)."""
         if self.args.algorithm == "ippo":
-            return result.reward
+            return result.reward.unsqueeze(-1)
         if self.args.algorithm == "mappo":
-            return result.team_reward.unsqueeze(1).expand_as(result.reward)
-        if credit is None:  # marlcc --no-shapley
-            n_learn = mask.sum(1, keepdim=True).clamp(min=1)
-            return (result.team_reward.unsqueeze(1) / n_learn).expand_as(result.reward)
-        return credit
+            return result.team_reward.view(-1, 1, 1).expand(*result.reward.shape, 1)
+        n_all = result.reward.shape[-1]
+        private = result.info.get("private_cost")
+        private = torch.zeros_like(result.reward) if private is None else private
+        private = torch.where(mask, private, torch.zeros_like(private)) / n_all
+        task = (result.team_reward + private.sum(-1)).unsqueeze(-1).expand_as(private)
+        return torch.stack([task, -private], dim=-1)
 
-    def shapley_credit(self, env_actions: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """[E, N] phi_i + v(empty)/n over learning agents, from one batched counterfactual call."""
+    def shapley_credit(self, rollout: Rollout) -> torch.Tensor:
+        """[T, E, N] phi_i of the action-value critic's coalition game (see the top), zero for non-learners."""
         t0 = time.perf_counter()
-        e = self.env
-        hoods_fn = getattr(e, "neighbourhoods", None)
-        method = shapley.resolve_method(self.args.shapley_method, e.num_agents)
-        hoods = hoods_fn(shapley.DEFAULT_NEIGHBOURHOOD) if (method == "factorised" and hoods_fn) else None
-        plan = shapley.make_plan(method, e.num_envs, e.num_agents, self.args.shapley_samples, hoods,
-                                 self.generator, self.device)
-        values = e.coalition_values(env_actions, plan.coalitions)
-        phi = plan.credit(values)
-        n_learn = mask.sum(1, keepdim=True).clamp(min=1)
-        credit = torch.where(mask, phi + values[:, :1] / n_learn, torch.zeros_like(phi))
+        a, critic = self.args, self.agent.action_critic
+        T, E, N, A = rollout.actions.shape
+        B = T * E
+        method = shapley.resolve_method(a.shapley_method, N)
+        hoods = rollout.hoods.reshape(B, N, -1) if (method == "factorised" and rollout.hoods is not None) else None
+        if method == "factorised" and hoods is None:
+            hoods = shapley.index_neighbourhoods(B, N, a.shapley_neighbourhood, self.device)
+        plan = shapley.make_plan(method, B, N, a.shapley_samples, hoods, self.generator, self.device)
+        with torch.no_grad():
+            values = coalition_advantages(critic, rollout.state.reshape(B, -1), rollout.actions.reshape(B, N, A),
+                                          rollout.means.reshape(B, N, A), rollout.mask.reshape(B, N),
+                                          plan.coalitions)
+        phi = plan.credit(values).reshape(T, E, N)
         self._credit_seconds += time.perf_counter() - t0
-        return credit
+        return torch.where(rollout.mask, phi, torch.zeros_like(phi))
+
+    def fit_action_critic(self, rollout: Rollout, task_advantage: torch.Tensor) -> dict[str, float]:
+        """Regress the action-value critic onto the team-task advantages [T, E] of this rollout."""
+        a, critic = self.args, self.agent.action_critic
+        T, E, N, A = rollout.actions.shape
+        state = rollout.state.reshape(T * E, -1)
+        joint = joint_actions(rollout.actions, rollout.mask).reshape(T * E, N, A)
+        target = task_advantage.reshape(-1)
+        keep = rollout.mask.reshape(T * E, N).any(-1)
+        state, joint, target = state[keep], joint[keep], target[keep]
+        if target.numel() == 0:
+            return {}
+        critic.scale.update(target.unsqueeze(-1))
+        critic.state_norm.update(state)
+        target_n = target / torch.sqrt(critic.scale.var + 1e-8).float()
+        losses = []
+        mb = max(1, target.numel() // a.num_minibatches)
+        for _ in range(a.q_epochs):
+            for idx in torch.randperm(target.numel(), device=self.device).split(mb):
+                loss = 0.5 * ((critic(state[idx], joint[idx]) - target_n[idx]) ** 2).mean()
+                self.q_optimizer.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(critic.parameters(), a.max_grad_norm)
+                self.q_optimizer.step()
+                losses.append(loss.item())
+        return {"q_loss": sum(losses) / len(losses)}
+
+    def advantages(self, rollout: Rollout, adv: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        """[T, E, N] each agent's advantage from the streams' GAE advantages [T, E, N, H] (the table at the top)."""
+        if adv.shape[-1] == 1:
+            return adv[..., 0], {}
+        mask = rollout.mask
+        n = mask.sum(-1).clamp(min=1)
+        task = (adv[..., 0] * mask).sum(-1) / n  # [T, E] the team-task advantage (mean of the learners' estimates)
+        private = adv[..., 1]
+        if not self.uses_shapley:
+            return (task / n).unsqueeze(-1) + private, {}
+        phi = self.shapley_credit(rollout)
+        explained = phi.sum(-1)
+        residual = task - explained
+        out = phi + (self.args.credit_residual * residual / n).unsqueeze(-1) + private
+        has = mask.any(-1)
+        var = task[has].var()
+        stats = {"credit_explained_variance": (1.0 - residual[has].var() / var).item() if var > 0 else float("nan"),
+                 "credit_abs_mean": phi[mask].abs().mean().item()}
+        stats.update(self.fit_action_critic(rollout, task))
+        return out, stats
 
     # -- one iteration ------------------------------------------------------------------------------
     @torch.no_grad()
     def collect(self) -> tuple[Rollout, torch.Tensor]:
         a, e, T = self.args, self.env, self.args.num_steps
         E = e.num_envs
-        buf = {k: [] for k in ("obs", "state", "actions", "logprobs", "rewards", "dones", "values", "mask")}
+        keys = ("obs", "state", "actions", "means", "logprobs", "rewards", "dones", "bootstrap", "values", "mask")
+        buf: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
+        hoods: list[torch.Tensor] = []
+        want_hoods = (self.uses_shapley and shapley.resolve_method(a.shapley_method, e.num_agents) == "factorised"
+                      and hasattr(e, "neighbourhoods"))
         self.episode_returns, self.episode_infos = [], {}
         scale = e.action_scale.to(self.device)
         for _ in range(T):
             obs, state = self._next.obs, self._next.state
-            mask = e.learning_mask.to(self.device).bool()
+            mask = e.learning_mask.to(self.device).bool().clone()  # a copy: the env resets its mask in place
+            if want_hoods:
+                hoods.append(e.neighbourhoods(a.shapley_neighbourhood))
             dist = self.agent.actor.dist(obs)
             action = dist.sample()
-            env_actions = action.clamp(-1.0, 1.0) * scale
-            credit = self.shapley_credit(env_actions, mask) if a.algorithm == "marlcc" and not a.no_shapley else None
-            result = e.step(env_actions)
-            reward = self.agent_rewards(result, mask, credit)
-            buf["obs"].append(obs)
-            buf["state"].append(state)
-            buf["actions"].append(action)
-            buf["logprobs"].append(dist.log_prob(action).sum(-1))
-            buf["rewards"].append(reward.float())
-            # continuing: an episode end is a reset inside one task, so a collision costs its penalty plus
-            # the restart instead of ending a stream of negative rewards (which would make crashing pay)
-            buf["dones"].append(torch.zeros_like(result.done, dtype=torch.float) if a.continuing
-                                else result.done.float())
-            buf["values"].append(self.agent.value(state, obs))
-            buf["mask"].append(mask)
+            values = self.agent.value(state, obs)
+            result = e.step(action.clamp(-1.0, 1.0) * scale)
+            done = result.done.bool()
+            bootstrap = torch.zeros_like(values)
+            truncated = result.info.get("truncated")
+            if a.continuing:
+                done = torch.zeros_like(done)
+            elif truncated is not None and "final_obs" in result.info and bool(truncated.any()):
+                final = self.agent.value(result.info["final_state"], result.info["final_obs"])
+                bootstrap = torch.where(truncated.view(-1, 1, 1), final, bootstrap)
+            for k, v in (("obs", obs), ("state", state), ("actions", action), ("means", dist.mean),
+                         ("logprobs", dist.log_prob(action).sum(-1)), ("rewards", self.reward_streams(result, mask).float()),
+                         ("dones", done.float()), ("bootstrap", bootstrap), ("values", values), ("mask", mask)):
+                buf[k].append(v)
             self._track_episodes(result)
             self._next = result
             self.global_step += E
-        rollout = Rollout(**{k: torch.stack(v) for k, v in buf.items()})
+        rollout = Rollout(**{k: torch.stack(v) for k, v in buf.items()},
+                          hoods=torch.stack(hoods) if hoods else None)
         next_value = self.agent.value(self._next.state, self._next.obs)
         return rollout, next_value
 
@@ -379,28 +575,31 @@ class Learner:
         if done.any():
             self.episode_returns += self._running_return[done].tolist()
             for key, val in result.info.items():
-                if key.startswith("final_") and torch.is_tensor(val) and val.shape[:1] == done.shape:
+                if key.startswith("final_") and torch.is_tensor(val) and val.shape[:1] == done.shape \
+                        and val.dim() == 1:
                     self.episode_infos.setdefault(key[len("final_"):], []).extend(val[done].float().tolist())
             self._running_return[done] = 0.0
 
     def update(self, rollout: Rollout, next_value: torch.Tensor) -> dict[str, float]:
         a = self.args
-        advantages, returns = compute_gae(rollout.rewards, rollout.values, rollout.dones, next_value,
-                                          a.gamma, a.gae_lambda)
-        self.agent.value_norm.update(returns[rollout.mask].unsqueeze(-1))
-        T, E, N = rollout.rewards.shape
-        state = rollout.state.unsqueeze(2).expand(T, E, N, -1)
+        adv_h, returns = compute_gae(rollout.rewards, rollout.values, rollout.dones, next_value, a.gamma,
+                                     a.gae_lambda, rollout.bootstrap)
+        advantages, credit_stats = self.advantages(rollout, adv_h)
         sel = rollout.mask
+        self.agent.update_value_norm(returns[sel])
+        T, E, N = sel.shape
+        state = rollout.state.unsqueeze(2).expand(T, E, N, -1)
         b_obs, b_state = rollout.obs[sel], state[sel]
         b_act, b_logp = rollout.actions[sel], rollout.logprobs[sel]
         b_adv, b_ret = advantages[sel], returns[sel]
-        b_old_v = self.agent.value_norm(rollout.values[sel].unsqueeze(-1)).squeeze(-1)
-        b_target = self.agent.value_norm(b_ret.unsqueeze(-1)).squeeze(-1)
+        b_old_v = self.agent.value_norm(rollout.values[sel])
+        b_target = self.agent.value_norm(b_ret)
         B = b_obs.shape[0]
         mb = max(1, B // a.num_minibatches)
         b_label = self._controller_labels(b_obs) if a.bc_coef > 0 else None
         stats: dict[str, list[float]] = {k: [] for k in ("policy_loss", "value_loss", "entropy", "approx_kl",
-                                                           "clipfrac", "bc_loss")}
+                                                           "clipfrac", "value_clipfrac", "bc_loss")}
+        stop = False
         for _ in range(a.update_epochs):
             perm = torch.randperm(B, device=self.device)
             for start in range(0, B, mb):
@@ -413,11 +612,14 @@ class Learner:
                 adv = (adv - adv.mean()) / (adv.std() + 1e-8)
                 pg_loss = torch.max(-adv * ratio, -adv * ratio.clamp(1 - a.clip_coef, 1 + a.clip_coef)).mean()
                 # the critic sees each sample as a one-agent slice: state [B, S], obs [B, 1, O]
-                v = self.agent.critic(b_state[idx], b_obs[idx].unsqueeze(1)).squeeze(-1)
+                v = self.agent.critic(b_state[idx], b_obs[idx].unsqueeze(1)).squeeze(-2)
                 v_loss = (v - b_target[idx]) ** 2
                 if a.clip_value:
-                    v_clip = b_old_v[idx] + (v - b_old_v[idx]).clamp(-a.clip_coef, a.clip_coef)
-                    v_loss = torch.max(v_loss, (v_clip - b_target[idx]) ** 2)
+                    delta = v - b_old_v[idx]
+                    v_clip = b_old_v[idx] + delta.clamp(-a.clip_coef, a.clip_coef)
+                    clipped_loss = (v_clip - b_target[idx]) ** 2
+                    stats["value_clipfrac"].append((clipped_loss > v_loss).float().mean().item())
+                    v_loss = torch.max(v_loss, clipped_loss)
                 v_loss = 0.5 * v_loss.mean()
                 entropy = dist.entropy().sum(-1).mean()
                 loss = pg_loss + a.vf_coef * v_loss - a.ent_coef * entropy
@@ -430,21 +632,34 @@ class Learner:
                 nn.utils.clip_grad_norm_(self.agent.parameters(), a.max_grad_norm)
                 self.optimizer.step()
                 with torch.no_grad():
+                    kl = ((ratio - 1) - log_ratio).mean().item()
                     stats["policy_loss"].append(pg_loss.item())
                     stats["value_loss"].append(v_loss.item())
                     stats["entropy"].append(entropy.item())
-                    stats["approx_kl"].append(((ratio - 1) - log_ratio).mean().item())
+                    stats["approx_kl"].append(kl)
                     stats["clipfrac"].append(((ratio - 1).abs() > a.clip_coef).float().mean().item())
-            if a.target_kl is not None and stats["approx_kl"][-1] > a.target_kl:
+                if a.target_kl is not None and kl > a.target_kl:
+                    stop = True
+                    break
+            if stop:
                 break
         # normalizer statistics move only between iterations, so rollout and update see the same inputs
         self.agent.actor.obs_norm.update(b_obs)
         self.agent.critic.obs_norm.update(b_obs)
         self.agent.critic.state_norm.update(rollout.state)
         out = {k: sum(v) / len(v) for k, v in stats.items() if v}
-        var_y = b_ret.var()
-        residual = (b_ret - rollout.values[sel]).var()
-        out["explained_variance"] = float("nan") if var_y == 0 else (1 - residual / var_y).item()
+        if stats["value_clipfrac"]:  # the first minibatch: the critic has not moved yet, so nothing may clip
+            out["value_clipfrac_first"] = stats["value_clipfrac"][0]
+        out["minibatches"] = float(len(stats["policy_loss"]))
+        out["early_stop"] = float(stop)
+        out["policy_std"] = self.agent.actor.log_std.clamp(*a.log_std_bounds).exp().mean().item()
+        var_y = b_ret.var(0)
+        residual = (b_ret - rollout.values[sel]).var(0)
+        ev = torch.where(var_y > 0, 1 - residual / var_y.clamp(min=1e-12), torch.full_like(var_y, float("nan")))
+        out["explained_variance"] = ev[0].item()
+        if ev.numel() > 1:
+            out["explained_variance_private"] = ev[1].item()
+        out.update(credit_stats)
         return out
 
     @torch.no_grad()
@@ -522,7 +737,7 @@ class Learner:
             rollout_s=t1 - t0,
             update_s=t2 - t1,
             credit_s=self._credit_seconds,
-            mean_step_reward=rollout.rewards[rollout.mask].mean().item(),
+            mean_step_reward=rollout.rewards[..., 0][rollout.mask].mean().item(),
             episodes=len(self.episode_returns),
             episode_return=(sum(self.episode_returns) / len(self.episode_returns)) if self.episode_returns
             else float("nan"),
@@ -543,6 +758,7 @@ class Learner:
             "args": asdict(self.args),
             "agent": self.agent.state_dict(),
             "optimizer": self.optimizer.state_dict(),
+            "q_optimizer": self.q_optimizer.state_dict() if self.q_optimizer is not None else None,
             "iteration": self.iteration,
             "global_step": self.global_step,
             "pretrained": self.pretrained,
@@ -550,10 +766,28 @@ class Learner:
             "generator": self.generator.get_state(),
             "dims": {"obs": self.env.obs_dim, "state": self.env.state_dim, "action": self.env.action_dim},
             "action_scale": self.env.action_scale.tolist(),
+            "provenance": self.provenance(),
         }
 
-    def init_from(self, ckpt: dict[str, Any]) -> None:
-        """Fine-tuning: start from a checkpoint's networks and normalizers (a fresh optimizer, this run's
+    def provenance(self) -> dict[str, Any]:
+        """How this policy came about (exported into the model's metadata)."""
+        a = self.args
+        if a.algorithm != "marlcc":
+            credit = {"mappo": "team reward", "ippo": "local reward"}[a.algorithm]
+        elif a.no_shapley:
+            credit = "equal split + private costs"
+        else:
+            method = shapley.resolve_method(a.shapley_method, self.env.num_agents)
+            credit = f"shapley-q {method}" + (f" K={a.shapley_samples}" if method == "mc" else "") + \
+                (f" M={a.shapley_neighbourhood}" if method == "factorised" else "")
+        return {"algorithm": a.algorithm, "credit": credit, "seed": a.seed, "frames": self.global_step,
+                "iterations": self.iteration, "scenario": a.scenario, "env_kwargs": dict(a.env_kwargs),
+                "pretraining": a.pretrain_controller if self.pretrained and a.pretrain_controller else "none",
+                "init_from": self.init_source, "gamma": a.gamma, "init_log_std": a.init_log_std,
+                "policy_rate_hz": 20}
+
+    def init_from(self, ckpt: dict[str, Any], source: str = "checkpoint") -> None:
+        """Fine-tuning: start from a checkpoint's networks and normalizers (fresh optimizers, this run's
         counters and init_log_std); the imitation phase counts as done."""
         if ckpt["dims"] != {"obs": self.env.obs_dim, "state": self.env.state_dim, "action": self.env.action_dim}:
             raise ValueError(f"checkpoint dims {ckpt['dims']} do not fit this run's env")
@@ -561,14 +795,18 @@ class Learner:
         with torch.no_grad():
             self.agent.actor.log_std.fill_(self.args.init_log_std)
         self.pretrained = True
+        self.init_source = source
 
     def load_state_dict(self, ckpt: dict[str, Any]) -> None:
-        """Resume: networks, optimizer, counters and random streams (the envs start fresh episodes)."""
+        """Resume: networks, optimizers, counters and random streams (the envs start fresh episodes)."""
         self.agent.load_state_dict(ckpt["agent"])
         self.optimizer.load_state_dict(ckpt["optimizer"])
+        if self.q_optimizer is not None and ckpt.get("q_optimizer") is not None:
+            self.q_optimizer.load_state_dict(ckpt["q_optimizer"])
         self.iteration = ckpt["iteration"]
         self.global_step = ckpt["global_step"]
         self.pretrained = ckpt.get("pretrained", False)
+        self.init_source = ckpt.get("provenance", {}).get("init_from", "none")
         torch.set_rng_state(ckpt["torch_rng"])
         self.generator.set_state(ckpt["generator"])
 
@@ -576,6 +814,8 @@ class Learner:
 def actor_from_checkpoint(ckpt: dict[str, Any]) -> Actor:
     """The trained actor of a checkpoint (for evaluation and export)."""
     dims = ckpt["dims"]
-    agent = Agent(dims["obs"], dims["state"], dims["action"])
-    agent.load_state_dict(ckpt["agent"])
-    return agent.actor.eval()
+    args = ckpt.get("args", {})
+    actor = Actor(dims["obs"], dims["action"], log_std_bounds=tuple(args.get("log_std_bounds", (-5.0, 0.0))))
+    prefix = "actor."
+    actor.load_state_dict({k[len(prefix):]: v for k, v in ckpt["agent"].items() if k.startswith(prefix)})
+    return actor.eval()

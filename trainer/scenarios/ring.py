@@ -36,7 +36,9 @@ class Ring(Scenario):
         self.num_agents, self.human_fraction = num_agents, human_fraction
         self.standstill_m, self.time_headway_s = 2.0, 0.6
         gap = circumference_m / num_agents - self.vehicle.length_m
-        self.target_speed_mps = float(np.clip((gap - self.standstill_m) / self.time_headway_s, 2.0, 15.0))
+        # the spacing policy's equilibrium, up to the humans' IDM desired speed (a lower clip would leave every
+        # controller a constant spacing penalty: at N = 10 the equilibrium is 27.5 m/s)
+        self.target_speed_mps = float(np.clip((gap - self.standstill_m) / self.time_headway_s, 2.0, 30.0))
         self.idm = IdmParams(desired_speed_mps=30.0, time_headway_s=1.0, standstill_m=2.0, max_accel_mps2=1.0,
                              comfort_decel_mps2=1.5, accel_noise_mps2=0.2)
         self.leader_disturbance = leader_disturbance

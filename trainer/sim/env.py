@@ -294,9 +294,14 @@ class FleetEnv:
         self._respawn_exits()
         self._sense_and_believe()
         st.human_noise = torch.randn(st.human_noise.shape, generator=self.gen, device=self.device)
-        done = st.t >= sc.horizon_steps
-        if self.config.terminate_on_collision:
-            done = done | ev["collided"].any(-1)
+        truncated = st.t >= sc.horizon_steps
+        terminated = ev["collided"].any(-1) if self.config.terminate_on_collision else torch.zeros_like(truncated)
+        done = truncated | terminated
+        info["private_cost"] = ev["private"]
+        info["terminated"] = terminated
+        info["truncated"] = truncated & ~terminated
+        if bool(done.any()):  # the true last observation, before the reset replaces it (bootstrap on truncation)
+            info["final_obs"], info["final_state"] = self._observe(), self.global_state()
         info["final_return"] = torch.where(done, st.ep_return, torch.zeros_like(team))
         info["final_length"] = torch.where(done, st.t.float(), torch.zeros_like(team))
         info["final_collisions"] = torch.where(done, st.ep_collisions, torch.zeros_like(team))

@@ -12,6 +12,9 @@ state before the step and is the same for all, so the full coalition reproduces 
           - w_collision [collided]
           + w_progress ds / (v_target dt)
     team reward = mean_i r_i
+
+The jerk and fuel terms are the car's private costs (`events["private"]`, >= 0): they depend on its
+own action alone, so MARL-CC pays them to the car directly instead of through the coalition game.
 """
 
 from __future__ import annotations
@@ -74,7 +77,8 @@ def car_contacts(x, y, heading, near_x, near_y, near_heading, length: float, wid
 def step_rewards(z_prev: torch.Tensor, z_next: torch.Tensor, accel_prev: torch.Tensor, route: torch.Tensor,
                  ctx: Context, routes: RouteMap, c: RewardConsts, w: RewardWeights,
                  pose: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None):
-    """(reward [..., N], events) for z_next [..., N, 5]; events: accel, collided [..., N] bool, components.
+    """(reward [..., N], events) for z_next [..., N, 5]; events: accel, collided [..., N] bool, private (jerk +
+    fuel cost, included in the reward), components.
 
     `pose`: the world (x, y, heading) of z_next if the caller has it (coalitions select it per agent).
     """
@@ -116,10 +120,10 @@ def step_rewards(z_prev: torch.Tensor, z_next: torch.Tensor, accel_prev: torch.T
     j_safe = safe + crossing
 
     track = ((v - c.target_speed_mps) / c.target_speed_mps) ** 2
-    reward = (-w.track * track - w.space * spacing - w.jerk * (jerk / c.jerk_scale_mps3) ** 2
-              - w.fuel * features.fuel_rate(v, accel, c.target_speed_mps) - w.safe * j_safe
+    private = w.jerk * (jerk / c.jerk_scale_mps3) ** 2 + w.fuel * features.fuel_rate(v, accel, c.target_speed_mps)
+    reward = (-w.track * track - w.space * spacing - private - w.safe * j_safe
               - w.collision * collided.float() + w.progress * ds / (c.target_speed_mps * c.dt_s))
-    events = {"accel": accel, "collided": collided, "car_contact": contact, "wall_contact": wall,
+    events = {"accel": accel, "collided": collided, "car_contact": contact, "wall_contact": wall, "private": private,
               "j_safe": j_safe, "gap": gap, "spacing_error": features.spacing_error(gap, v, c.standstill_m,
                                                                                     c.time_headway_s)}
     return reward, events

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+MAX_CAR_ID = 0xFFFF
+"""Car ids travel as uint16 in the belief message."""
+
 
 @dataclass(frozen=True)
 class Topic:
@@ -23,13 +26,24 @@ class Topic:
         _check_fleet(fleet)
         return self.key_template.format(fleet=fleet, car_id="*")
 
-    def car_id(self, key: str, fleet: str) -> int | None:
-        """The car id in a received key, or None if the key is not this topic of this fleet."""
+    def car_id(self, key: str, fleet: str, max_id: int = MAX_CAR_ID) -> int | None:
+        """The car id in a received key, or None if the key is not this topic of this fleet.
+
+        Never raises. The id must be ASCII decimal in its canonical form (what `key` writes: no sign, no
+        leading zero, no space) and within 0..max_id: `str.isdigit` alone would pass "²" or "٣", which
+        `int` then rejects or reads as another number."""
+        if not isinstance(key, str):
+            return None
         prefix, _, suffix = self.key_template.format(fleet=fleet, car_id="\0").partition("\0")
-        if not (key.startswith(prefix) and key.endswith(suffix)):
+        if not (key.startswith(prefix) and key.endswith(suffix)) or len(key) < len(prefix) + len(suffix):
             return None
         middle = key[len(prefix) : len(key) - len(suffix)]
-        return int(middle) if middle.isdigit() else None
+        if not (0 < len(middle) <= len(str(MAX_CAR_ID)) and middle.isascii() and middle.isdigit()):
+            return None
+        if middle != "0" and middle.startswith("0"):
+            return None
+        car_id = int(middle)
+        return car_id if car_id <= max_id else None
 
 
 def _check_fleet(fleet: str) -> None:

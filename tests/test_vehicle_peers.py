@@ -1,7 +1,10 @@
-"""Peer messages: validation and drop counting, injected link faults, age compensation and fusion, Zenoh loopback."""
+"""Peer messages: validation and drop counting, injected link faults, age compensation and fusion, Zenoh loopback.
+(Signatures, keys and hostile peers: tests/test_security.py.)"""
 
+import dataclasses
 import time
 
+import keyring
 import numpy as np
 import pytest
 
@@ -22,13 +25,17 @@ def key(car_id: int) -> str:
 
 
 def table() -> PeerTable:
-    return PeerTable(FLEET, own_id=1, path_id=0, stale_after_s=0.5, alive_after_s=1.0)
+    return PeerTable(FLEET, own_id=1, path_id=0, stale_after_s=0.5, alive_after_s=1.0, roster=keyring.roster(FLEET))
+
+
+def signed(msg: belief.Belief) -> bytes:
+    return keyring.signed(msg, FLEET)
 
 
 def test_valid_message_is_accepted_and_shown_in_health():
     t = table()
-    assert t.ingest(key(2), belief.encode(message()), NOW) is None
-    assert t.ingest(key(2), belief.encode(message(seq=2, stamp=NOW)), NOW + 0.05) is None
+    assert t.ingest(key(2), signed(message()), NOW) is None
+    assert t.ingest(key(2), signed(message(seq=2, stamp=NOW)), NOW + 0.05) is None
     (h,) = t.health(NOW + 0.1)
     assert h.car_id == 2 and h.alive and h.accepted == 2 and h.age_s == pytest.approx(0.1)
     assert h.rate_hz == pytest.approx(2 / 2.0)
@@ -39,13 +46,14 @@ def test_valid_message_is_accepted_and_shown_in_health():
 @pytest.mark.parametrize(
     "what, key_expr, payload, reason",
     [
-        ("malformed: truncated", key(2), belief.encode(message())[:50], "malformed"),
+        ("malformed: truncated", key(2), signed(message())[:50], "malformed"),
         ("malformed: garbage", key(2), b"\x00" * belief.SIZE, "malformed"),
-        ("forged: car 3 on car 2's key", key(2), belief.encode(message(car_id=3)), "forged"),
-        ("stale", key(2), belief.encode(message(stamp=NOW - 2.0)), "stale"),
-        ("future stamp", key(2), belief.encode(message(stamp=NOW + 5.0)), "future"),
-        ("other fleet / topic", "marlcc/other/car/2/belief", belief.encode(message()), "bad_key"),
-        ("other path", key(2), belief.encode(message(path_id=1)), "other_path"),
+        ("forged: car 3 on car 2's key, signed by car 2", key(2),
+         signed(dataclasses.replace(message(car_id=3), signer_id=2)), "forged"),
+        ("stale", key(2), signed(message(stamp=NOW - 2.0)), "stale"),
+        ("future stamp", key(2), signed(message(stamp=NOW + 5.0)), "future"),
+        ("other fleet / topic", "marlcc/other/car/2/belief", signed(message()), "bad_key"),
+        ("other path", key(2), signed(message(path_id=1)), "other_path"),
     ],
 )
 def test_bad_messages_are_dropped_and_counted(what, key_expr, payload, reason):
@@ -57,25 +65,25 @@ def test_bad_messages_are_dropped_and_counted(what, key_expr, payload, reason):
 
 def test_replayed_sequence_is_dropped():
     t = table()
-    assert t.ingest(key(2), belief.encode(message(seq=5)), NOW) is None
-    assert t.ingest(key(2), belief.encode(message(seq=5)), NOW) == "replayed"
-    assert t.ingest(key(2), belief.encode(message(seq=4, stamp=NOW)), NOW) == "replayed"
+    assert t.ingest(key(2), signed(message(seq=5)), NOW) is None
+    assert t.ingest(key(2), signed(message(seq=5)), NOW) == "replayed"
+    assert t.ingest(key(2), signed(message(seq=4, stamp=NOW)), NOW) == "replayed"
     assert t.drops["replayed"] == 2 and t.peers[2].latest.seq == 5
 
 
 def test_a_restarted_peer_is_accepted_again():
     t = table()
-    assert t.ingest(key(2), belief.encode(message(seq=500, stamp=NOW)), NOW) is None
-    later = NOW + 3.0  # it rebooted: sequence from 1, fresh stamps
-    assert t.ingest(key(2), belief.encode(message(seq=1, stamp=later)), later) is None
+    assert t.ingest(key(2), signed(message(seq=500, stamp=NOW)), NOW) is None
+    later = NOW + 3.0  # it rebooted: a new boot epoch, sequence from 1, fresh stamps
+    assert t.ingest(key(2), signed(dataclasses.replace(message(seq=1, stamp=later), epoch=7)), later) is None
     assert t.restarts == 1 and t.peers[2].latest.seq == 1 and t.drops["replayed"] == 0
 
 
-def test_own_messages_are_ignored_but_an_impostor_on_our_key_is_forged():
+def test_own_messages_are_ignored_whoever_sends_them():
     t = table()
-    assert t.ingest(key(1), belief.encode(message(car_id=1)), NOW) == "own"
+    assert t.ingest(key(1), signed(message(car_id=1)), NOW) == "own"
+    assert t.ingest(key(1), signed(message(car_id=4)), NOW) == "own"
     assert sum(t.drops.values()) == 0 and t.peers == {}
-    assert t.ingest(key(1), belief.encode(message(car_id=4)), NOW) == "forged"
 
 
 def test_link_emulator_off_passes_everything_at_once():
@@ -119,7 +127,7 @@ def test_two_peers_exchange_beliefs_over_loopback_zenoh():
         seq = 0
         while t.accepted < 3 and time.monotonic() < deadline:
             seq += 1
-            b.publish_belief(belief.encode(message(seq=seq, stamp=time.time())))
+            b.publish_belief(signed(message(seq=seq, stamp=time.time())))
             for k, payload in a.take():
                 t.ingest(k, payload, time.time())
             time.sleep(0.02)

@@ -57,28 +57,30 @@ def test_two_runtimes_exchange_beliefs_and_bad_messages_are_dropped(tmp_path):
         own2 = second.brain.estimator.mean[0]
         assert abs(first.table.peers[2].latest.mean[0] - own2) < 0.2
 
-        # A hostile or broken peer: forged, stale, replayed and malformed messages on the fleet's keys.
+        # A hostile or broken peer: unsigned, replayed, malformed messages and a car outside the roster.
         attacker = zenoh.open(zenoh_config([], ports, False))
+        captured = []
+        tap = attacker.declare_subscriber(topics.BELIEF.key("pair", 2),
+                                          lambda sample: captured.append(sample.payload.to_bytes()))
         try:
-            time.sleep(0.5)
+            assert wait_for(lambda: captured, 5.0)
             good = first.table.peers[2].latest
-            bad = [
-                (topics.BELIEF.key("pair", 2), belief.encode(belief.Belief(
-                    car_id=7, seq=10**6, stamp_s=time.time(), mean=good.mean, cov=good.cov))),  # forged sender
-                (topics.BELIEF.key("pair", 5), belief.encode(belief.Belief(
-                    car_id=5, seq=1, stamp_s=time.time() - 10.0, mean=good.mean, cov=good.cov))),  # stale
-                (topics.BELIEF.key("pair", 2), belief.encode(good)),  # replayed: an old sequence number
-                (topics.BELIEF.key("pair", 6), b"\x01\x02garbage"),  # malformed
-            ]
+            bad = [  # unsigned
+                (topics.BELIEF.key("pair", car), belief.encode(belief.Belief(
+                    car_id=car, seq=10**6, stamp_s=time.time(), mean=good.mean, cov=good.cov))) for car in (1, 2)]
+            bad += [(topics.BELIEF.key("pair", car), b"\x01\x02garbage") for car in (1, 2)]  # malformed
+            bad += [(topics.BELIEF.key("pair", 5), captured[-1]),  # car 5 is not in the roster: bad key
+                    (topics.BELIEF.key("pair", 2), captured[-1])]  # replayed: car 2's own signed bytes again
             before = {r: dict(c.runtime.table.drops) for r, c in enumerate(cars)}
             ticks_before = first.rate.index
             for key, payload in bad:
                 attacker.put(key, payload)
             assert wait_for(lambda: all(
                 c.runtime.table.drops[r] > before[i][r] for i, c in enumerate(cars)
-                for r in ("forged", "stale", "malformed")) and first.table.drops["replayed"] > before[0]["replayed"],
-                5.0), [c.runtime.table.drops for c in cars]
+                for r in ("unsigned", "bad_key", "malformed"))
+                and first.table.drops["replayed"] > before[0]["replayed"], 5.0), [c.runtime.table.drops for c in cars]
         finally:
+            tap.undeclare()
             attacker.close()
         assert 5 not in first.table.peers and 6 not in first.table.peers and 7 not in first.table.peers
         assert wait_for(lambda: first.rate.index > ticks_before + 10, 3.0)  # still running

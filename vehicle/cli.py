@@ -4,6 +4,7 @@
     marlcc-vehicle --config car.toml --check         validate config, open the devices, load the model, exit
     marlcc-vehicle probe /dev/ttyUSB0 --device imu   print live parsed readings of one device
     marlcc-vehicle replay logs/car3-....mcap         re-run estimator and controller on a log, report differences
+    marlcc-vehicle keys --out car3.key --id 3        create a car's signing key, print its roster line
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ COMMANDS = {
     "run": "run the car's control loop (the default: `marlcc-vehicle --id 3 [--config car.toml]`)",
     "probe": "print live parsed readings of one serial device (bench work on a real car)",
     "replay": "re-run estimator and controller on a recorded log and report differences",
+    "keys": "create a car's Ed25519 signing key file and print its public key as a roster line",
 }
 DEFAULT_CONFIG = "car.toml"
 
@@ -31,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
         "in a UKF, exchanges beliefs with peers over Zenoh, runs the ONNX policy and drives the motor "
         "controller through feedback linearization and a safety guard.",
         epilog="commands:\n" + "\n".join(f"  {k:<8} {v}" for k, v in COMMANDS.items())
-        + "\n\n`marlcc-vehicle probe --help` and `marlcc-vehicle replay --help` give their options.",
+        + "\n\n`marlcc-vehicle probe --help`, `replay --help` and `keys --help` give their options.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("command", nargs="?", choices=["run"], default="run", help="run (default)")
@@ -63,6 +65,17 @@ def replay_parser() -> argparse.ArgumentParser:
     return p
 
 
+def keys_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="marlcc-vehicle keys", description=COMMANDS["keys"],
+        epilog="The key file is created with mode 0600 and never overwritten: on an existing file the command "
+        "prints that key's roster line. Point security.key_file at it; collect the printed lines under [cars] "
+        "in the fleet's roster file (security.roster) on every car.")
+    p.add_argument("--out", required=True, help="key file to create (PEM, PKCS #8)")
+    p.add_argument("--id", type=int, required=True, help="the car's id (the roster line's key)")
+    return p
+
+
 def _load(args: argparse.Namespace):
     from marlcc.vehicle.config import ConfigError, load_config
 
@@ -75,7 +88,9 @@ def _load(args: argparse.Namespace):
 
 def check(cfg) -> int:
     """Open every device once and load the model; one line per item."""
+    from marlcc.vehicle.config import ConfigError
     from marlcc.vehicle.drivers.serial_port import open_port
+    from marlcc.vehicle.keys import load_security
     from marlcc.vehicle.policy import OnnxPolicy, PolicyError
 
     ok = True
@@ -91,6 +106,13 @@ def check(cfg) -> int:
         except Exception as exc:  # report every failing device, not just the first
             ok = False
             print(f"device {name}: FAILED to open {port}: {exc}")
+    try:
+        sec = load_security(cfg)
+        signing = f"signing as car {cfg.car.id}" if sec.signer else "UNSIGNED (security.required = false)"
+        print(f"security: ok ({signing}, roster of {len(sec.roster.keys)} cars)")
+    except ConfigError as exc:
+        ok = False
+        print(f"security: FAILED: {exc}")
     if cfg.policy.controller == "policy":
         try:
             policy = OnnxPolicy(cfg.policy.path, cfg.policy.lane_keeping_assist)
@@ -107,6 +129,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.check:
         return check(cfg)
+    from marlcc.vehicle.config import ConfigError
     from marlcc.vehicle.policy import PolicyError
     from marlcc.vehicle.runtime import Runtime
 
@@ -114,6 +137,9 @@ def run(args: argparse.Namespace) -> int:
         runtime = Runtime(cfg, args.log)
     except PolicyError as exc:
         print(f"marlcc-vehicle: {exc}", file=sys.stderr)
+        return 2
+    except ConfigError as exc:  # keys and roster are read here
+        print(f"marlcc-vehicle: bad config: {exc}", file=sys.stderr)
         return 2
 
     def stop(signum, _frame) -> None:
@@ -189,6 +215,31 @@ def replay(argv: list[str]) -> int:
     return 0
 
 
+def keys(argv: list[str]) -> int:
+    args = keys_parser().parse_args(argv)
+    from marlcc.vehicle.config import ConfigError
+    from marlcc.vehicle.keys import public_text, read_private_key, write_private_key
+
+    if not 0 <= args.id <= 0xFFFF:
+        print(f"marlcc-vehicle keys: --id must be in 0..65535, got {args.id}", file=sys.stderr)
+        return 2
+    try:
+        key = write_private_key(args.out)
+        print(f"created {args.out}", file=sys.stderr)
+    except FileExistsError:
+        try:
+            key = read_private_key(args.out, "--out")
+        except ConfigError as exc:
+            print(f"marlcc-vehicle keys: {exc}", file=sys.stderr)
+            return 2
+        print(f"{args.out} exists: kept, its public key below", file=sys.stderr)
+    except OSError as exc:
+        print(f"marlcc-vehicle keys: cannot create {args.out}: {exc}", file=sys.stderr)
+        return 2
+    print(f'{args.id} = "{public_text(key.public_key())}"')
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -196,6 +247,8 @@ def main(argv: list[str] | None = None) -> int:
         return probe(argv[1:])
     if argv and argv[0] == "replay":
         return replay(argv[1:])
+    if argv and argv[0] == "keys":
+        return keys(argv[1:])
     args = build_parser().parse_args(argv)
     if args.verbose:
         logging.getLogger().setLevel(logging.DEBUG)

@@ -188,6 +188,19 @@ class SafetySection:
 
 
 @dataclass
+class SecuritySection:
+    """Signed beliefs (vehicle/keys.py): this car's Ed25519 key and the fleet's roster of public keys."""
+
+    key_file: str = ""
+    """This car's private key (PEM), from `marlcc-vehicle keys`; relative paths are relative to the config file."""
+    roster: str = ""
+    """The fleet's roster (TOML: car id -> public key); relative paths are relative to the config file."""
+    required: bool = True
+    """Refuse to start without key_file and roster. false: a car without them publishes unsigned beliefs and,
+    with no roster, accepts none (bench work on one car)."""
+
+
+@dataclass
 class RecordSection:
     enabled: bool = True
     directory: str = "logs"
@@ -208,6 +221,7 @@ class CarConfig:
     cacc: CaccSection = field(default_factory=CaccSection)
     safety: SafetySection = field(default_factory=SafetySection)
     record: RecordSection = field(default_factory=RecordSection)
+    security: SecuritySection = field(default_factory=SecuritySection)
 
     @property
     def vehicle(self) -> VehicleParams:
@@ -363,6 +377,10 @@ def load_config(path: str | Path, car_id: int | None = None, controller: str | N
     cfg = from_dict(data)
     if cfg.policy.path and not Path(cfg.policy.path).is_absolute():
         cfg.policy.path = str((path.parent / cfg.policy.path).resolve())
+    for name in ("key_file", "roster"):
+        value = getattr(cfg.security, name)
+        if value and not Path(value).is_absolute():
+            setattr(cfg.security, name, str((path.parent / value).resolve()))
     return cfg
 
 

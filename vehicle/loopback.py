@@ -3,7 +3,9 @@ range finders and Maestro on pseudo-terminals.
 
 Not the HIL emulator (`vehicle/hil_sim/` is the realistic one): cars move with the shared Frenet model,
 sensors read the shared measurement models plus noise, the front range also sees the car ahead. The
-runtime under test gets nothing but bytes on its ptys, exactly as from real devices.
+runtime under test gets nothing but bytes on its ptys, exactly as from real devices. Each fleet name
+the world configures gets a key per car and a roster (`vehicle.keys.provision_fleet`) in a temporary
+folder that `close` removes, so the runtimes sign and verify as real cars do.
 """
 
 from __future__ import annotations
@@ -12,10 +14,13 @@ import fcntl
 import math
 import os
 import pty
+import shutil
+import tempfile
 import threading
 import time
 import tty
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -25,6 +30,7 @@ from marlcc.shared.model import TOY_CAR, VehicleParams, curvature_from_steering
 from marlcc.shared.track import Track, testbed
 from marlcc.vehicle import config as car_config
 from marlcc.vehicle.drivers import imu, maestro, ultrasonic
+from marlcc.vehicle.keys import provision_fleet
 
 
 class PtyDevice:
@@ -100,6 +106,16 @@ class LoopbackWorld:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._pulses: dict[int, dict[int, int]] = {c.car_id: {} for c in self.cars}
+        self._keys_dir = Path(tempfile.mkdtemp(prefix="marlcc-loopback-keys-"))
+        self._keys: dict[str, tuple[dict[int, Path], Path]] = {}
+        """Fleet name -> (car id -> key file, roster file)."""
+
+    def security(self, fleet: str, car_id: int) -> dict[str, str]:
+        """Config section [security] of car `car_id` of this world in `fleet` (the fleet's keys made on first use)."""
+        if fleet not in self._keys:
+            self._keys[fleet] = provision_fleet(self._keys_dir / fleet, fleet, [c.car_id for c in self.cars])
+        files, roster = self._keys[fleet]
+        return {"key_file": str(files[car_id]), "roster": str(roster)}
 
     def config(self, loop_car: LoopbackCar, **sections: dict[str, Any]) -> car_config.CarConfig:
         """A config for `loop_car` pointing at its ptys (extra sections/keys merged in)."""
@@ -110,6 +126,8 @@ class LoopbackWorld:
         }
         for name, values in sections.items():
             data[name] = {**data.get(name, {}), **values}
+        fleet = data["car"].get("fleet", car_config.CarSection.fleet)
+        data["security"] = {**self.security(fleet, loop_car.car_id), **data.get("security", {})}
         return car_config.from_dict(data)
 
     def _noise(self, std: float, n: int) -> np.ndarray:
@@ -172,3 +190,4 @@ class LoopbackWorld:
         self.stop()
         for car in self.cars:
             car.close()
+        shutil.rmtree(self._keys_dir, ignore_errors=True)

@@ -3,8 +3,14 @@
 - `PeerLink` owns the one Zenoh session (peer mode, explicit endpoints, multicast off by default):
   it publishes the car's belief and status and hands every received belief to a ring buffer (the
   callback only appends: a slow callback would make Zenoh drop samples).
-- `PeerTable` is pure: `ingest` validates one message (decodes, sender id == key id, stale by age,
-  replayed by sequence, other path) and counts drops per reason; `health` is the per-peer view.
+- `PeerTable` is pure: `accept` validates one message and counts drops per reason; `health` is the
+  per-peer view. In order: the key (ASCII decimal id within the roster's range), our own key (ignored),
+  the payload (`shared.belief.decode`), unsigned, signer not in the roster, signer not the key's car,
+  payload car id not the key's car, bad signature, then on the signed values: stale or future stamp
+  (freshness window), replayed (per signer: boot epoch + sequence number; a new epoch with a later stamp
+  is a restarted car), other path. Nothing is stored before the signature has been verified, so a forger
+  cannot poison the replay state. Nothing raises out of it: an exception is counted ("error") and
+  logged once per kind (`ErrorLog`), and so is one in the Zenoh callback.
 - `LinkEmulator` optionally delays and drops received messages (config `peers.inject_*`, off by
   default) so the HIL fleet can emulate lossy links on a clean loopback network.
 - `fuse_neighbour` age-compensates a neighbour's belief (its intended acceleration; covariance inflated
@@ -19,6 +25,7 @@ from __future__ import annotations
 import collections
 import heapq
 import json
+import logging
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,12 +33,30 @@ import numpy as np
 
 from marlcc.shared import belief as belief_codec
 from marlcc.shared import estimation, topics
+from marlcc.vehicle.keys import Roster
 
-DROP_REASONS = ("bad_key", "malformed", "forged", "stale", "future", "replayed", "other_path", "overflow",
-                "injected_loss")
+log = logging.getLogger("marlcc.vehicle.peers")
+DROP_REASONS = ("bad_key", "malformed", "unsigned", "unknown_key", "wrong_key", "forged", "bad_signature", "stale",
+                "future", "replayed", "other_path", "overflow", "injected_loss", "error")
+MAX_MESSAGE_BYTES = 65536
+"""Zenoh drops larger messages in its transport (transport.link.rx.max_message_size) before any callback:
+a belief is 182 bytes, a status a few kB."""
 FUTURE_TOLERANCE_S = 0.2
 """A stamp this far ahead of the receiver's clock means unsynchronised clocks or a forged stamp."""
 RATE_WINDOW_S = 2.0
+
+
+class ErrorLog:
+    """Exceptions caught on the receive path, counted per kind ("where:ExceptionType"); each kind logged once."""
+
+    def __init__(self) -> None:
+        self.counts: dict[str, int] = {}
+
+    def record(self, where: str, exc: BaseException) -> None:
+        kind = f"{where}:{type(exc).__name__}"
+        self.counts[kind] = self.counts.get(kind, 0) + 1
+        if self.counts[kind] == 1:
+            log.error("receive path: %s raised %s: %s (counted; logged once per kind)", where, type(exc).__name__, exc)
 
 
 @dataclass
@@ -54,19 +79,24 @@ class PeerHealth:
 
 
 class PeerTable:
-    """Validated latest belief of every peer; drop counters by reason."""
+    """Verified latest belief of every peer; drop counters by reason.
 
-    def __init__(self, fleet: str, own_id: int, path_id: int, stale_after_s: float, alive_after_s: float) -> None:
+    own_id None (the fleet monitor) ignores no key; path_id None accepts every path."""
+
+    def __init__(self, fleet: str, own_id: int | None, path_id: int | None, stale_after_s: float,
+                 alive_after_s: float, roster: Roster) -> None:
         self.fleet = fleet
         self.own_id = own_id
         self.path_id = path_id
         self.stale_after_s = stale_after_s
         self.alive_after_s = alive_after_s
+        self.roster = roster
         self.peers: dict[int, PeerState] = {}
         self.drops: dict[str, int] = dict.fromkeys(DROP_REASONS, 0)
+        self.errors = ErrorLog()
         self.accepted = 0
         self.restarts = 0
-        """Peers that came back with a reset sequence number."""
+        """Peers that came back with a new boot epoch."""
 
     def drop(self, reason: str, count: int = 1) -> str:
         self.drops[reason] += count
@@ -74,37 +104,63 @@ class PeerTable:
 
     def ingest(self, key: str, payload: bytes, now_s: float) -> str | None:
         """Validate one message received at wall time now_s; None if accepted, else the drop reason."""
-        key_id = topics.BELIEF.car_id(key, self.fleet)
+        result = self.accept(key, payload, now_s)
+        return None if isinstance(result, belief_codec.Belief) else result
+
+    def accept(self, key: str, payload: bytes, now_s: float) -> belief_codec.Belief | str:
+        """The accepted belief, or the drop reason ("own" for our own publication: not a drop). Never raises."""
+        try:
+            return self._accept(key, payload, now_s)
+        except Exception as exc:  # a bug here must cost one message, not the car
+            self.errors.record("ingest", exc)
+            return self.drop("error")
+
+    def _accept(self, key: str, payload: bytes, now_s: float) -> belief_codec.Belief | str:
+        key_id = topics.BELIEF.car_id(key, self.fleet, self.roster.max_id)
         if key_id is None:
             return self.drop("bad_key")
+        if key_id == self.own_id:
+            return "own"  # our own publication looped back (or someone else's on our key): never used
         msg = belief_codec.decode(payload)
         if isinstance(msg, belief_codec.DecodeError):
             return self.drop("malformed")
+        if msg.signature is None:
+            return self.drop("unsigned")
+        if msg.signer_id not in self.roster:
+            return self.drop("unknown_key")
+        if msg.signer_id != key_id:
+            return self.drop("wrong_key")  # a fleet member's key on another car's key expression
         if msg.car_id != key_id:
             return self.drop("forged")
-        if key_id == self.own_id:
-            return "own"  # our own publication looped back: not a drop
+        if not self.roster.verify(msg):
+            return self.drop("bad_signature")
+        # From here on the epoch, sequence number and stamp are the signer's own.
         age = now_s - msg.stamp_s
         if age > self.stale_after_s:
             return self.drop("stale")
         if age < -FUTURE_TOLERANCE_S:
             return self.drop("future")
         state = self.peers.get(key_id)
-        if state is not None and msg.seq <= state.latest.seq:
-            # A lower sequence with a stamp well past the last accepted one is a restarted peer, not a replay
-            # (a replayed message carries its old stamp, and is stale by then anyway).
-            if msg.stamp_s <= state.latest.stamp_s + self.stale_after_s:
-                return self.drop("replayed")
-            self.restarts += 1
-        if msg.path_id != self.path_id:
+        restarted = False
+        if state is not None:
+            last = state.latest
+            if msg.epoch == last.epoch:
+                if msg.seq <= last.seq:
+                    return self.drop("replayed")
+            elif msg.stamp_s <= last.stamp_s:
+                return self.drop("replayed")  # an older boot's message, replayed or late
+            else:
+                restarted = True
+        if self.path_id is not None and msg.path_id != self.path_id:
             return self.drop("other_path")
+        self.restarts += restarted
         if state is None:
             state = self.peers[key_id] = PeerState(msg, now_s)
         state.latest, state.last_rx_s = msg, now_s
         state.arrivals.append(now_s)
         state.accepted += 1
         self.accepted += 1
-        return None
+        return msg
 
     def fresh(self, now_s: float) -> list[belief_codec.Belief]:
         """Latest beliefs no older than the stale age now."""
@@ -179,6 +235,7 @@ def zenoh_config(listen: list[str], connect: list[str], multicast: bool) -> Any:
     conf.insert_json5("connect/endpoints", json.dumps(connect))
     conf.insert_json5("scouting/multicast/enabled", "true" if multicast else "false")
     conf.insert_json5("scouting/delay", "0")
+    conf.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES))
     return conf
 
 
@@ -186,22 +243,27 @@ class PeerLink:
     """The car's Zenoh session: publish belief and status, receive the fleet's beliefs into a ring buffer."""
 
     def __init__(self, fleet: str, car_id: int, listen: list[str], connect: list[str], multicast: bool = False,
-                 buffer_size: int = 256) -> None:
+                 buffer_size: int = 256, errors: ErrorLog | None = None) -> None:
         import zenoh
 
         self.fleet = fleet
         self.car_id = car_id
         self._ring: collections.deque = collections.deque(maxlen=buffer_size)
         self.overflow = 0
+        self.errors = errors or ErrorLog()
         self.session = zenoh.open(zenoh_config(listen, connect, multicast))
         self._belief_pub = self.session.declare_publisher(topics.BELIEF.key(fleet, car_id))
         self._status_pub = self.session.declare_publisher(topics.STATUS.key(fleet, car_id))
         self._sub = self.session.declare_subscriber(topics.BELIEF.subscription(fleet), self._on_sample)
 
     def _on_sample(self, sample: Any) -> None:
-        if len(self._ring) == self._ring.maxlen:
-            self.overflow += 1
-        self._ring.append((str(sample.key_expr), sample.payload.to_bytes()))
+        try:
+            item = (str(sample.key_expr), sample.payload.to_bytes())
+            if len(self._ring) == self._ring.maxlen:
+                self.overflow += 1
+            self._ring.append(item)
+        except Exception as exc:  # never into Zenoh's thread: count, log once per kind
+            self.errors.record("callback", exc)
 
     def take(self) -> list[tuple[str, bytes]]:
         """Everything received since the last call (`overflow` counts what the full ring pushed out)."""

@@ -7,8 +7,10 @@ is reopened by its driver while the guard brings the car to a controlled stop; t
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
+import secrets
 import threading
 import time
 from dataclasses import dataclass, field
@@ -24,6 +26,7 @@ from marlcc.vehicle.brain import CarBrain, Decision, Sample
 from marlcc.vehicle.config import CarConfig
 from marlcc.vehicle.drivers import imu, maestro, ultrasonic
 from marlcc.vehicle.health import FrozenSignal, InputHealth
+from marlcc.vehicle.keys import load_security
 from marlcc.vehicle.peers import LinkEmulator, PeerLink, PeerTable
 from marlcc.vehicle.policy import OnnxPolicy
 from marlcc.vehicle.ratekeeper import RateKeeper, Tick
@@ -138,7 +141,9 @@ class Runtime:
         self.brain = CarBrain(cfg, self.policy)
         self.devices = Devices(cfg)
         p = cfg.peers
-        self.table = PeerTable(cfg.car.fleet, cfg.car.id, cfg.car.path_id, p.stale_after_s, p.alive_after_s)
+        self.security = load_security(cfg)
+        self.table = PeerTable(cfg.car.fleet, cfg.car.id, cfg.car.path_id, p.stale_after_s, p.alive_after_s,
+                               self.security.roster)
         self.emulator = LinkEmulator(p.inject_delay_s, p.inject_delay_jitter_s, p.inject_loss, p.inject_seed)
         self.link: PeerLink | None = None
         self.health = InputHealth({"imu": cfg.safety.imu_stale_s, "ranges": cfg.safety.ranges_stale_s})
@@ -147,6 +152,8 @@ class Runtime:
         self._log_path = log_path
         self.stop_event = threading.Event()
         self.seq = 0
+        self.epoch = secrets.randbits(32)
+        """Boot epoch in every belief: a restarted car starts its sequence numbers again under a new one."""
         self.last_command: GuardedCommand = neutral_command()
         self.first_command_s: float | None = None
         self.watch = Stopwatch()
@@ -160,7 +167,7 @@ class Runtime:
         cfg = self.cfg
         self.devices.start()
         self.link = PeerLink(cfg.car.fleet, cfg.car.id, cfg.zenoh.listen, cfg.zenoh.connect, cfg.zenoh.multicast,
-                             cfg.peers.buffer_size)
+                             cfg.peers.buffer_size, self.table.errors)
         if cfg.record.enabled:
             path = self._log_path or Path(cfg.record.directory) / (
                 f"car{cfg.car.id}-{datetime.now(UTC).strftime('%Y%m%dT%H%M%S')}.mcap")
@@ -211,7 +218,9 @@ class Runtime:
     def exchange(self, t: Tick) -> list[belief_codec.Belief]:
         """Publish own belief; validate what arrived; return the fresh peer beliefs (fused in decide)."""
         self.seq += 1
-        self.link.publish_belief(belief_codec.encode(self.brain.own_message(self.seq, t.wall_s)))
+        own = dataclasses.replace(self.brain.own_message(self.seq, t.wall_s), epoch=self.epoch)
+        signer = self.security.signer
+        self.link.publish_belief(belief_codec.encode(own, signer.sign if signer else None))
         self.watch.lap("publish")
         received = self.link.take()
         released, lost = self.emulator.pass_through([(t.now_s, item) for item in received], t.now_s)
@@ -278,7 +287,8 @@ class Runtime:
                       "gap_m": round(self.brain.ahead.gap_m, 4),
                       "closing_mps": round(self.brain.ahead.closing_speed_mps, 4)},
             "peers": {"heard": [h.__dict__ for h in self.table.health(t.wall_s)], "drops": self.table.drops,
-                      "accepted": self.table.accepted, "restarts": self.table.restarts},
+                      "accepted": self.table.accepted, "restarts": self.table.restarts,
+                      "errors": self.table.errors.counts, "signed": self.security.signer is not None},
             "inputs": self.health.view(t.now_s),
             "estimator": est.counters.__dict__,
             "devices": self.devices.health(),
@@ -295,7 +305,7 @@ def belief_to_dict(m: belief_codec.Belief) -> dict[str, Any]:
     return {"car_id": m.car_id, "seq": m.seq, "stamp_s": m.stamp_s, "mean": np.asarray(m.mean).tolist(),
             "cov": np.asarray(m.cov).tolist(), "path_id": m.path_id, "valid": m.valid,
             "target_speed_mps": m.target_speed_mps, "accel_along_mps2": m.accel_along_mps2,
-            "accel_lateral_mps2": m.accel_lateral_mps2}
+            "accel_lateral_mps2": m.accel_lateral_mps2, "epoch": m.epoch}
 
 
 def belief_from_dict(d: dict[str, Any]) -> belief_codec.Belief:

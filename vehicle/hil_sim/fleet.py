@@ -9,6 +9,11 @@ The launcher also joins the fleet's Zenoh mesh as a monitor: it subscribes to ev
 belief topics (what the cars publish anyway) to show the live view and to score beliefs against the
 world's ground truth afterwards. Nothing flows from the world to a car except device bytes.
 
+Every run is signed: the launcher makes a fresh Ed25519 key per car and the fleet's roster under
+`<run_dir>/keys/` (`vehicle.keys.provision_fleet`) and points each car's `[security]` at them. The
+monitor verifies beliefs with the cars' own `PeerTable` (roster, replay, freshness) and counts what it
+accepted itself; nothing it receives can raise out of its callbacks or its loop.
+
 Every process started here is stopped and reaped: SIGTERM then SIGKILL on the way out (also on Ctrl-C
 and on an exception), and each runtime gets PR_SET_PDEATHSIG so it dies with a launcher killed by -9.
 """
@@ -46,6 +51,8 @@ from marlcc.vehicle.hil_sim.devices import (
     UltrasonicEmulator,
 )
 from marlcc.vehicle.hil_sim.world import World, WorldConfig
+from marlcc.vehicle.keys import Roster, provision_fleet
+from marlcc.vehicle.peers import ErrorLog, PeerTable, zenoh_config
 
 DEFAULT_POLICY = "models/testbed.onnx"
 EXIT_OK, EXIT_COLLISION, EXIT_NOT_ANSWERING, EXIT_STARTUP, EXIT_INTERRUPTED = 0, 3, 4, 5, 130
@@ -207,29 +214,30 @@ def _own_cpu_s() -> float:
 
 
 class Monitor:
-    """The launcher's Zenoh session: status and belief of every car into ring buffers (callbacks only append)."""
+    """The launcher's Zenoh session: status and belief of every car into ring buffers (callbacks only append);
+    `table` verifies the beliefs as a car does (signature, roster, freshness, replay)."""
 
-    def __init__(self, fleet_name: str, listen_port: int, car_ports: list[int]) -> None:
+    def __init__(self, fleet_name: str, listen_port: int, car_ports: list[int], roster: Roster,
+                 stale_after_s: float = car_config.PeersSection.stale_after_s) -> None:
         import zenoh  # the launcher's only Zenoh use; imported here so the world runs without it
 
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"peer"')
-        conf.insert_json5("listen/endpoints", json.dumps([endpoint(listen_port)]))
-        conf.insert_json5("connect/endpoints", json.dumps([endpoint(p) for p in car_ports]))
-        conf.insert_json5("scouting/multicast/enabled", "false")
         self.fleet = fleet_name
+        self.table = PeerTable(fleet_name, None, None, stale_after_s, car_config.PeersSection.alive_after_s, roster)
+        self.errors: ErrorLog = self.table.errors
         self.status: deque[tuple[float, str, bytes]] = deque(maxlen=4096)
         self.beliefs: deque[tuple[float, str, bytes]] = deque(maxlen=65536)
-        self._session = zenoh.open(conf)
+        self._session = zenoh.open(zenoh_config([endpoint(listen_port)], [endpoint(p) for p in car_ports], False))
         self._subs = [
             self._session.declare_subscriber(topics.STATUS.subscription(fleet_name), self._on(self.status)),
             self._session.declare_subscriber(topics.BELIEF.subscription(fleet_name), self._on(self.beliefs)),
         ]
 
-    @staticmethod
-    def _on(buffer: deque) -> Callable[[Any], None]:
+    def _on(self, buffer: deque) -> Callable[[Any], None]:
         def callback(sample: Any) -> None:
-            buffer.append((time.time(), str(sample.key_expr), sample.payload.to_bytes()))
+            try:
+                buffer.append((time.time(), str(sample.key_expr), sample.payload.to_bytes()))
+            except Exception as exc:  # never into Zenoh's thread
+                self.errors.record("monitor callback", exc)
         return callback
 
     def drain(self, buffer: deque) -> list[tuple[float, str, bytes]]:
@@ -255,8 +263,9 @@ class CarRecord:
     last_status_s: float | None = None
     """Monotonic time of the latest status."""
     beliefs: list[tuple[float, float, np.ndarray, np.ndarray, int]] = field(default_factory=list)
-    """(receive wall time, stamp, mean [5], cov [5, 5], seq) of every belief the monitor heard."""
+    """(receive wall time, stamp, mean [5], cov [5, 5], seq) of every belief the monitor accepted (verified)."""
     bad_messages: int = 0
+    """Messages on this car's keys the monitor dropped (bad status JSON; beliefs failing verification)."""
     exit_code: int | None = None
 
 
@@ -355,12 +364,14 @@ class Fleet:
                                     "(train and export one, or use --controller cacc)")
         self.run_dir.mkdir(parents=True, exist_ok=True)
         ports = free_ports(opts.cars + 1)
+        key_files, roster_file = provision_fleet(self.run_dir / "keys", self.fleet_name, list(range(opts.cars)))
         device_paths = self._build_devices()
-        s0, _, _ = self.track.to_track(self.world.x[:, 0], self.world.x[:, 1], self.world.x[:, 2])
+        s0 = self.world.grid_s  # the starting grid, not the world's truth (each car sits a little off its mark)
         for car in range(opts.cars):
             data = car_config_dict(car, opts, float(s0[car]), ports, device_paths[car], self.fleet_name, self.run_dir,
                                    self.track.name)
             data["devices"]["motor"] = "/dev/null"  # placeholder for the schema check; replaced below
+            data["security"] = {"key_file": str(key_files[car].resolve()), "roster": str(roster_file.resolve())}
             cfg = car_config.from_dict(data)
             motor = MotorEmulator(self.world, car, motor_calibration(cfg), self._injector(car, "motor", 2),
                                   timeout_s=opts.motor_timeout_s)
@@ -378,7 +389,8 @@ class Fleet:
             )
             self.procs.append(proc)
             self.proc_stats.append(ProcStats(proc.pid))
-        self.monitor = Monitor(self.fleet_name, ports[opts.cars], ports[: opts.cars])
+        self.monitor = Monitor(self.fleet_name, ports[opts.cars], ports[: opts.cars],
+                               Roster.load(roster_file, self.fleet_name))
 
     # ------------------------------------------------------------------------------------------ running
 
@@ -386,28 +398,39 @@ class Fleet:
         self._stop_signal = signum
 
     def _take_messages(self, now_mono: float) -> None:
+        """Status and beliefs the monitor received since the last call; a bad one is counted, never raised."""
         assert self.monitor is not None
         for _, key, payload in self.monitor.drain(self.monitor.status):
-            car = topics.STATUS.car_id(key, self.fleet_name)
-            if car is None or not 0 <= car < len(self.records):
-                continue
-            rec = self.records[car]
             try:
-                rec.status = json.loads(payload.decode())
-            except (UnicodeDecodeError, json.JSONDecodeError):
-                rec.bad_messages += 1
-                continue
-            rec.status_count += 1
-            rec.last_status_s = now_mono
+                self._take_status(key, payload, now_mono)
+            except Exception as exc:
+                self.monitor.errors.record("monitor status", exc)
+        table = self.monitor.table
         for received, key, payload in self.monitor.drain(self.monitor.beliefs):
-            car = topics.BELIEF.car_id(key, self.fleet_name)
-            if car is None or not 0 <= car < len(self.records):
+            msg = table.accept(key, payload, received)
+            car = topics.BELIEF.car_id(key, self.fleet_name, len(self.records) - 1)
+            if car is None:
                 continue
-            msg = belief_codec.decode(payload)
-            if not msg or msg.car_id != car:
+            if isinstance(msg, belief_codec.Belief):
+                self.records[car].beliefs.append((received, msg.stamp_s, msg.mean, msg.cov, msg.seq))
+            else:
                 self.records[car].bad_messages += 1
-                continue
-            self.records[car].beliefs.append((received, msg.stamp_s, msg.mean, msg.cov, msg.seq))
+
+    def _take_status(self, key: str, payload: bytes, now_mono: float) -> None:
+        car = topics.STATUS.car_id(key, self.fleet_name, len(self.records) - 1)
+        if car is None:
+            return
+        rec = self.records[car]
+        try:
+            status = json.loads(payload.decode())
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            status = None
+        if not isinstance(status, dict):
+            rec.bad_messages += 1
+            return
+        rec.status = status
+        rec.status_count += 1
+        rec.last_status_s = now_mono
 
     def _check_processes(self) -> str | None:
         for car, proc in enumerate(self.procs):

@@ -2,14 +2,19 @@
 the receive path that never raises, and hostile peers on loopback Zenoh (tcp/127.0.0.1, multicast off)."""
 
 
+import threading
+import time
+
 import keyring
 import numpy as np
 import pytest
+import zenoh
+from test_vehicle_runtime import wait_for
 
 from marlcc.shared import belief, topics
 from marlcc.vehicle import keys
 from marlcc.vehicle.config import ConfigError, from_dict
-from marlcc.vehicle.peers import PeerTable
+from marlcc.vehicle.peers import PeerLink, PeerTable, zenoh_config
 
 FLEET = "sec"
 NOW = 5000.0
@@ -200,3 +205,164 @@ def test_keys_command_creates_a_key_once_and_prints_its_roster_line(tmp_path):
     roster = tmp_path / "roster.toml"
     roster.write_text(f'[cars]\n3 = "{public}"\n')
     assert keys.public_text(keys.Roster.load(roster, FLEET).keys[3]) == public
+
+
+# ------------------------------------------------------------------------------------------ on loopback Zenoh
+
+
+class BrokenPayload:
+    """Stands in for a zenoh.ZBytes whose copy fails."""
+
+    def __len__(self) -> int:
+        return belief.SIZE
+
+    def to_bytes(self) -> bytes:
+        raise MemoryError("payload too big to copy")
+
+
+class FakeSample:
+    key_expr = "marlcc/sec/car/2/belief"
+    payload = BrokenPayload()
+
+
+def test_an_exception_in_the_zenoh_callback_is_counted_and_survived():
+    link = PeerLink(FLEET, 1, listen=["tcp/127.0.0.1:27531"], connect=[])
+    try:
+        for _ in range(3):
+            link._on_sample(FakeSample())
+        assert link.errors.counts == {"callback:MemoryError": 3} and link.take() == []
+    finally:
+        link.close()
+
+
+@pytest.mark.timeout(120)
+def test_a_hostile_peer_cannot_steer_a_car_and_the_check_would_catch_one_that_could(tmp_path):
+    """Two runtimes on loopback devices; a hostile Zenoh session publishes a phantom stationary car just ahead
+    of car 1 under car 2's key: unsigned, signed by an unknown key, by car 1's key, and with a huge sequence
+    number; replays car 2's own bytes; sends non-ASCII keys, empty, big and huge payloads. Nothing is accepted,
+    every drop is counted by reason, car 1 goes on following the real car 2. Then the same phantom signed with
+    car 2's real key (a stolen key: what an unsigned fleet accepted from anyone) does stop car 1, so the checks
+    here see a car that is steered."""
+    from marlcc.vehicle.loopback import LoopbackWorld
+    from marlcc.vehicle.runtime import Runtime
+
+    world = LoopbackWorld([0.5, 2.3], seed=3).start()
+    ports = ["tcp/127.0.0.1:27541", "tcp/127.0.0.1:27542"]
+    runtimes, threads = [], []
+    attacker = None
+    try:
+        for i, car in enumerate(world.cars):
+            cfg = world.config(car, car={"fleet": FLEET}, zenoh={"listen": [ports[i]], "connect": ports[:i]},
+                               record={"enabled": False})
+            rt = Runtime(cfg).open()
+            runtimes.append(rt)
+            threads.append(threading.Thread(target=rt.run, daemon=True))
+            threads[-1].start()
+        first, second = runtimes
+        assert wait_for(lambda: first.table.accepted > 20 and first.brain.ahead.car_id == 2
+                        and first.last_command.speed_mps > 0.3, 15.0), "car 1 never followed car 2"
+
+        attacker = zenoh.open(zenoh_config([], ports, False))
+        captured = []
+        tap = attacker.declare_subscriber(key(2), lambda sample: captured.append(sample.payload.to_bytes()))
+        assert wait_for(lambda: captured, 5.0)
+        stolen = keys.Signer(2, FLEET, keys.read_private_key(world.security(FLEET, 2)["key_file"]))
+
+        def phantom(seq: int, signer_id: int = 2) -> belief.Belief:
+            own = first.brain.estimator.mean
+            return belief.Belief(car_id=2, seq=seq, stamp_s=time.time(), epoch=second.epoch, signer_id=signer_id,
+                                 mean=np.array([own[0] + 0.45, 0.0, 0.0, 0.0, 0.0]), cov=np.eye(5) * 1e-4)
+
+        def attack(i: int) -> list[tuple[str, bytes]]:
+            return [
+                (key(2), belief.encode(phantom(10**6 + i))),  # unsigned
+                (key(2), belief.encode(phantom(10**6 + i, 9), keys.Signer(9, FLEET, keyring.private_key(9)).sign)),
+                (key(2), belief.encode(phantom(10**6 + i, 1), keys.Signer(1, FLEET, keyring.private_key(1)).sign)),
+                (key(2), belief.encode(phantom(10**9 + i), keys.Signer(2, FLEET, keyring.private_key(2)).sign)),
+                (key(2), captured[-1]),  # replay of car 2's own signed message
+                (f"marlcc/{FLEET}/car/²/belief", belief.encode(phantom(i))),
+                (f"marlcc/{FLEET}/car/٢/belief", captured[-1]),
+                (key(2), b""),
+                (key(2), b"\xff" * 60_000),  # big: malformed
+                (key(2), b"\xff" * 1_000_000),  # huge: dropped in the callback without a copy
+            ]
+
+        before = [dict(rt.table.drops) for rt in runtimes]
+        accepted_before = first.table.peers[2].accepted
+        gaps, states = [], []
+        for i in range(40):  # 2 s at 20 Hz
+            for k, payload in attack(i):
+                attacker.put(k, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+            gaps.append(first.brain.ahead.gap_m)
+            states.append(first.last_command.state)
+            time.sleep(0.05)
+        expected = {"unsigned": 40, "unknown_key": 40, "wrong_key": 40, "bad_signature": 40, "bad_key": 80,
+                    "malformed": 80, "oversize": 40}
+        assert wait_for(lambda: all(first.table.drops[r] - before[0][r] >= n for r, n in expected.items()), 5.0), \
+            first.table.drops
+        assert first.table.drops["replayed"] > before[0]["replayed"]
+        # Car 2 ignores everything on its own key, and counts what came on the others.
+        assert second.table.drops["bad_key"] - before[1]["bad_key"] >= 80
+        assert first.table.drops["error"] == 0 and not first.table.errors.counts
+        assert first.table.peers[2].latest.seq < 10**6 and first.table.peers[2].accepted > accepted_before + 20
+        # The real gap is about 1.4 m (CACC wants 0.3 m + 0.6 s x speed); the phantom's would be about 0.05 m.
+        assert min(gaps) > 0.6 and set(states) == {"ok"}, (min(gaps), set(states))
+        print(f"gap under attack: min {min(gaps):.2f} m, max {max(gaps):.2f} m; drops {first.table.drops}")
+        assert all(t.is_alive() for t in threads)
+
+        # The control: the phantom signed with car 2's own key is accepted and brakes car 1.
+        for i in range(20):
+            attacker.put(key(2), belief.encode(phantom(2 * 10**9 + i), stolen.sign))
+            time.sleep(0.05)
+        print(f"stolen key: gap {first.brain.ahead.gap_m:.2f} m, guard {first.last_command.state}")
+        assert first.brain.ahead.gap_m < 0.3 and first.last_command.state != "ok"
+        tap.undeclare()
+    finally:
+        if attacker is not None:
+            attacker.close()
+        for rt in runtimes:
+            rt.stop_event.set()
+        for t in threads:
+            t.join(timeout=5.0)
+        for rt in runtimes:
+            rt.close()
+        world.close()
+
+
+@pytest.mark.timeout(60)
+def test_the_fleet_monitor_verifies_beliefs_counts_for_itself_and_survives_garbage(tmp_path):
+    from marlcc.vehicle.hil_sim.fleet import Fleet, FleetOptions, Monitor
+    from marlcc.vehicle.hil_sim.report import message_counts
+
+    fleet = Fleet(FleetOptions(cars=2, fleet_name=FLEET, run_dir=tmp_path))
+    fleet.monitor = Monitor(FLEET, 27551, [], keyring.roster(FLEET, cars=[0, 1]))
+    peer = zenoh.open(zenoh_config([], ["tcp/127.0.0.1:27551"], False))
+    try:
+        time.sleep(0.5)  # let the session connect before publishing
+        genuine = 30
+        for seq in range(1, genuine + 1):
+            now = time.time()
+            puts = [(key(0), signed(message(car_id=0, seq=seq, stamp=now)))]
+            puts += [(key(0), signed(message(car_id=0, seq=10**9 + seq, stamp=now), key_of=1)),  # hijack, bad signature
+                     (key(0), belief.encode(message(car_id=0, seq=2 * 10**9, stamp=now))),  # unsigned
+                     (key(1), signed(message(car_id=1, seq=seq, stamp=now), key_of=4)),  # forged car 1
+                     (f"marlcc/{FLEET}/car/²/belief", b"x"), (f"marlcc/{FLEET}/car/²/status", b"{}"),
+                     (topics.STATUS.key(FLEET, 1), b"\xff\xfe"), (topics.STATUS.key(FLEET, 1), b"[1, 2]"),
+                     (key(1), b"\0" * 2_000_000)]
+            for k, payload in puts:
+                peer.put(k, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+            time.sleep(0.01)
+        assert wait_for(lambda: len(fleet.monitor.beliefs) >= 4 * genuine and len(fleet.monitor.status) >= 2 * genuine,
+                        5.0)
+        fleet._take_messages(time.monotonic())
+        counts = fleet.monitor_counts()
+    finally:
+        peer.close()
+        fleet.close()
+    r0, r1 = fleet.records
+    assert len(r0.beliefs) == genuine and r1.beliefs == [] and max(b[4] for b in r0.beliefs) == genuine
+    assert message_counts(r0)["sent"] == genuine  # its own count, not a sequence span of 2e9
+    assert r0.bad_messages == 2 * genuine and r1.bad_messages == 3 * genuine  # 1 belief + 2 statuses per round
+    assert r1.status == {} and r1.status_count == 0
+    assert counts == {"accepted": genuine, "errors": {}, "drops": {
+        "bad_signature": 2 * genuine, "unsigned": genuine, "bad_key": genuine, "oversize": genuine}}

@@ -37,10 +37,10 @@ from marlcc.vehicle.keys import Roster
 
 log = logging.getLogger("marlcc.vehicle.peers")
 DROP_REASONS = ("bad_key", "malformed", "unsigned", "unknown_key", "wrong_key", "forged", "bad_signature", "stale",
-                "future", "replayed", "other_path", "overflow", "injected_loss", "error")
+                "future", "replayed", "other_path", "overflow", "oversize", "injected_loss", "error")
 MAX_MESSAGE_BYTES = 65536
-"""Zenoh drops larger messages in its transport (transport.link.rx.max_message_size) before any callback:
-a belief is 182 bytes, a status a few kB."""
+"""The receive callback drops a bigger sample without copying it (a belief is 182 bytes, a status a few kB).
+Zenoh's own transport.link.rx.max_message_size did not stop a 1 MB put on loopback (eclipse-zenoh 1.10)."""
 FUTURE_TOLERANCE_S = 0.2
 """A stamp this far ahead of the receiver's clock means unsynchronised clocks or a forged stamp."""
 RATE_WINDOW_S = 2.0
@@ -101,6 +101,13 @@ class PeerTable:
     def drop(self, reason: str, count: int = 1) -> str:
         self.drops[reason] += count
         return reason
+
+    def count_link_drops(self, link: PeerLink) -> None:
+        """Take over what the link's callback dropped (ring overflow, oversize samples) since the last call."""
+        for reason in ("overflow", "oversize"):
+            new = getattr(link, reason) - self.drops[reason]
+            if new > 0:
+                self.drop(reason, new)
 
     def ingest(self, key: str, payload: bytes, now_s: float) -> str | None:
         """Validate one message received at wall time now_s; None if accepted, else the drop reason."""
@@ -235,7 +242,6 @@ def zenoh_config(listen: list[str], connect: list[str], multicast: bool) -> Any:
     conf.insert_json5("connect/endpoints", json.dumps(connect))
     conf.insert_json5("scouting/multicast/enabled", "true" if multicast else "false")
     conf.insert_json5("scouting/delay", "0")
-    conf.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES))
     return conf
 
 
@@ -250,6 +256,8 @@ class PeerLink:
         self.car_id = car_id
         self._ring: collections.deque = collections.deque(maxlen=buffer_size)
         self.overflow = 0
+        self.oversize = 0
+        """Samples bigger than MAX_MESSAGE_BYTES, dropped in the callback."""
         self.errors = errors or ErrorLog()
         self.session = zenoh.open(zenoh_config(listen, connect, multicast))
         self._belief_pub = self.session.declare_publisher(topics.BELIEF.key(fleet, car_id))
@@ -258,6 +266,9 @@ class PeerLink:
 
     def _on_sample(self, sample: Any) -> None:
         try:
+            if len(sample.payload) > MAX_MESSAGE_BYTES:
+                self.oversize += 1
+                return
             item = (str(sample.key_expr), sample.payload.to_bytes())
             if len(self._ring) == self._ring.maxlen:
                 self.overflow += 1

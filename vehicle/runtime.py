@@ -226,9 +226,7 @@ class Runtime:
         released, lost = self.emulator.pass_through([(t.now_s, item) for item in received], t.now_s)
         if lost:
             self.table.drop("injected_loss", lost)
-        overflow = self.link.overflow - self.table.drops["overflow"]
-        if overflow > 0:
-            self.table.drop("overflow", overflow)
+        self.table.count_link_drops(self.link)
         for key, payload in released:
             self.table.ingest(key, payload, t.wall_s)
         self._status(t)

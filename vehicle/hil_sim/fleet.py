@@ -52,7 +52,7 @@ from marlcc.vehicle.hil_sim.devices import (
 )
 from marlcc.vehicle.hil_sim.world import World, WorldConfig
 from marlcc.vehicle.keys import Roster, provision_fleet
-from marlcc.vehicle.peers import ErrorLog, PeerTable, zenoh_config
+from marlcc.vehicle.peers import MAX_MESSAGE_BYTES, ErrorLog, PeerTable, zenoh_config
 
 DEFAULT_POLICY = "models/testbed.onnx"
 EXIT_OK, EXIT_COLLISION, EXIT_NOT_ANSWERING, EXIT_STARTUP, EXIT_INTERRUPTED = 0, 3, 4, 5, 130
@@ -235,6 +235,9 @@ class Monitor:
     def _on(self, buffer: deque) -> Callable[[Any], None]:
         def callback(sample: Any) -> None:
             try:
+                if len(sample.payload) > MAX_MESSAGE_BYTES:
+                    self.table.drop("oversize")
+                    return
                 buffer.append((time.time(), str(sample.key_expr), sample.payload.to_bytes()))
             except Exception as exc:  # never into Zenoh's thread
                 self.errors.record("monitor callback", exc)
@@ -291,6 +294,8 @@ class FleetResult:
     late_ticks: int
     """Ticks that started more than one world period late."""
     device_stats: dict
+    monitor: dict = field(default_factory=dict)
+    """The monitor's own belief verification: accepted, drops by reason, receive-path errors by kind."""
 
 
 @dataclass
@@ -474,8 +479,15 @@ class Fleet:
             ready_wall_s=clock.ready_wall, ready_index=clock.ready_index, end_reason=end_reason,
             exit_code=exit_code, world_cpu_s=_own_cpu_s() - clock.world_cpu_start,
             world_rss_peak_mb=usage.ru_maxrss / 1024.0, overrun_steps=clock.overrun_steps,
-            late_ticks=clock.late_ticks, device_stats=self.device_stats(),
+            late_ticks=clock.late_ticks, device_stats=self.device_stats(), monitor=self.monitor_counts(),
         )
+
+    def monitor_counts(self) -> dict:
+        if self.monitor is None:
+            return {}
+        table = self.monitor.table
+        return {"accepted": table.accepted, "drops": {k: v for k, v in table.drops.items() if v},
+                "errors": dict(table.errors.counts)}
 
     def _play_world(self, clock: _RunClock, elapsed: float, dt: float) -> None:
         """The world steps due by now (catching up after a late wake-up), each with the devices' I/O."""

@@ -90,18 +90,16 @@ def status_value(status: dict, *keys: str) -> Any:
 
 
 def message_counts(rec: CarRecord) -> dict[str, Any]:
-    """Beliefs sent (the span of sequence numbers the monitor heard: seq rises by one per message), received and
-    dropped as the car's status counts them (peers.accepted, the sum of peers.drops), and the monitor's own view."""
+    """Beliefs sent: the monitor's own count of the car's beliefs it verified and accepted (signature, freshness,
+    replay; a lower bound on what the car sent, never a figure a peer supplies, such as a sequence number span).
+    Received and dropped as the car's status counts them (peers.accepted, the sum of peers.drops)."""
     st = rec.status
-    seqs = [b[4] for b in rec.beliefs]
-    span = (max(seqs) - min(seqs) + 1) if seqs else 0
     drops = status_value(st, "peers.drops")
     return {
-        "sent": span,
+        "sent": len(rec.beliefs),
         "received": status_value(st, "peers.accepted"),
         "dropped": sum(drops.values()) if isinstance(drops, dict) else None,
         "dropped_by_reason": {k: v for k, v in drops.items() if v} if isinstance(drops, dict) else None,
-        "monitor_heard": len(seqs),
         "monitor_bad": rec.bad_messages,
     }
 
@@ -228,6 +226,7 @@ def build_report(result: FleetResult) -> dict[str, Any]:
     return report
 
 
+    report["monitor"] = result.monitor
 def write_report(report: dict[str, Any], path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

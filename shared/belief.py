@@ -54,6 +54,9 @@ FLAG_VALID = 0x01
 MEAN_LOW = np.array([-1.0, -50.0, -math.pi - 1e-3, -5.0, -20.0])
 MEAN_HIGH = np.array([1e7, 50.0, math.pi + 1e-3, 100.0, 20.0])
 MAX_VARIANCE = 1e6
+MIN_EIGENVALUE = 1e-10
+"""The covariance's smallest eigenvalue must reach this (a 10 µm std): a matrix that passes Cholesky with
+denormal variances (the fuzz run found 6.6e-42) would carry near-infinite weight into a fusion."""
 MAX_ABS_ACCEL = 50.0
 
 
@@ -151,9 +154,11 @@ def decode(payload: bytes | bytearray | memoryview) -> Belief | DecodeError:
     if np.any(diag <= 0) or np.any(diag > MAX_VARIANCE):
         return DecodeError("covariance diagonal out of range")
     try:
-        np.linalg.cholesky(cov)
+        smallest = float(np.linalg.eigvalsh(cov)[0])
     except np.linalg.LinAlgError:
-        return DecodeError("covariance not positive definite")
+        smallest = math.nan
+    if not smallest >= MIN_EIGENVALUE:
+        return DecodeError(f"covariance not positive definite (smallest eigenvalue {smallest:.3g})")
     return Belief(
         car_id=car_id,
         seq=seq,

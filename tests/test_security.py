@@ -2,6 +2,7 @@
 the receive path that never raises, and hostile peers on loopback Zenoh (tcp/127.0.0.1, multicast off)."""
 
 
+import dataclasses
 import threading
 import time
 
@@ -107,6 +108,13 @@ def test_hostile_messages_are_dropped_by_reason(what, car_id, payload, reason):
     t = table()
     assert t.ingest(f"marlcc/{FLEET}/car/{car_id}/belief", payload, NOW) == reason, what
     assert t.drops[reason] == 1 and sum(t.drops.values()) == 1 and t.accepted == 0 and t.peers == {}
+
+
+def test_a_covariance_with_denormal_variances_is_refused():
+    """Found by bench/fuzz_decoders.py: such a matrix passed Cholesky and would weigh near-infinitely in fusion."""
+    cov = np.diag([6.6e-42, 2e-41, 8e-4, 1e-3, 1e-3])
+    out = belief.decode(signed(dataclasses.replace(message(), cov=cov)))
+    assert isinstance(out, belief.DecodeError) and "positive definite" in out.reason
 
 
 def test_a_hijack_with_a_huge_sequence_number_does_not_poison_the_replay_state():

@@ -15,7 +15,7 @@ from test_vehicle_runtime import wait_for
 from marlcc.shared import belief, topics
 from marlcc.vehicle import keys
 from marlcc.vehicle.config import ConfigError, from_dict
-from marlcc.vehicle.peers import PeerLink, PeerTable, zenoh_config
+from marlcc.vehicle.peers import PeerLink, PeerTable, TransportSecurity, access_control_rules, zenoh_config
 
 FLEET = "sec"
 NOW = 5000.0
@@ -374,3 +374,66 @@ def test_the_fleet_monitor_verifies_beliefs_counts_for_itself_and_survives_garba
     assert r1.status == {} and r1.status_count == 0
     assert counts == {"accepted": genuine, "errors": {}, "drops": {
         "bad_signature": 2 * genuine, "unsigned": genuine, "bad_key": genuine, "oversize": genuine}}
+
+
+@pytest.mark.timeout(90)
+def test_mtls_and_access_control_admit_only_fleet_members_each_on_its_own_keys(tmp_path):
+    """Zenoh mTLS + access control (config zenoh.tls_*, zenoh.access_control): car 2's genuine beliefs reach car 1;
+    a peer holding car 3's certificate cannot put under car 2's key; one without a certificate (TLS or plain TCP)
+    delivers nothing. The control: a car 1 with TLS but without access control does get car 3's put on car 2's key."""
+    ca, certs = keys.write_tls_certificates(tmp_path, ["car1", "car2", "car3"])
+
+    def transport(name: str, acl: bool) -> TransportSecurity:
+        return TransportSecurity(str(ca), str(certs[name][0]), str(certs[name][1]),
+                                 access_control_rules(FLEET, [1, 2, 3]) if acl else None)
+
+    guarded = PeerLink(FLEET, 1, ["tls/127.0.0.1:27561"], [], transport=transport("car1", True))
+    open_ = PeerLink(FLEET, 1, ["tls/127.0.0.1:27562"], [], transport=transport("car1", False))
+    both = ["tls/127.0.0.1:27561", "tls/127.0.0.1:27562"]
+    car2 = PeerLink(FLEET, 2, [], both, transport=transport("car2", True))
+    car3 = zenoh.open(zenoh_config([], both, False, transport("car3", False)))
+    no_cert = zenoh.open(zenoh_config([], both, False, TransportSecurity(str(ca), "", "")))
+    plain = zenoh.open(zenoh_config([], ["tcp/127.0.0.1:27561", "tcp/127.0.0.1:27562"], False))
+    try:
+        received: dict[str, list[bytes]] = {"guarded": [], "open": []}
+
+        def heard() -> bool:
+            for name, link in (("guarded", guarded), ("open", open_)):
+                received[name] += [p for _, p in link.take()]
+            return all(any(p.startswith(b"car2") for p in r) for r in received.values())
+
+        def put_all(i: int) -> None:
+            car2.publish_belief(b"car2 %d" % i)
+            for session, tag in ((car3, b"car3"), (no_cert, b"nocert"), (plain, b"plain")):
+                session.put(key(2), tag + b" %d" % i, congestion_control=zenoh.CongestionControl.BLOCK)
+
+        assert wait_for(lambda: (put_all(0), heard())[1], 10.0), received
+        for i in range(1, 21):
+            put_all(i)
+        time.sleep(0.5)
+        heard()
+        tags = {name: {p.split()[0] for p in payloads} for name, payloads in received.items()}
+        assert tags["guarded"] == {b"car2"}, tags
+        assert tags["open"] == {b"car2", b"car3"}, tags  # without access control car 3 could put on car 2's key
+    finally:
+        for session in (car3, no_cert, plain):
+            session.close()
+        for link in (car2, guarded, open_):
+            link.close()
+
+
+def test_tls_config_is_all_or_nothing_and_turns_into_the_transport(tmp_path):
+    from marlcc.vehicle.peers import transport_security
+
+    devices = {"imu": "/dev/null", "motor": "/dev/null"}
+    tls = {"tls_root_ca": "ca.pem", "tls_certificate": "car1.pem", "tls_private_key": "car1.key"}
+    cfg = from_dict({"devices": devices, "zenoh": {**tls, "listen": ["tls/127.0.0.1:7447"], "access_control": True}})
+    t = transport_security(cfg.zenoh, "lab", [1, 2])
+    assert t is not None and t.certificate == "car1.pem"
+    assert {s["id"] for s in t.access_control["subjects"]} == {"car1", "car2", "monitor"}
+    assert transport_security(from_dict({"devices": devices}).zenoh, "lab", [1]) is None
+    for zenoh_section, key in [({"tls_root_ca": "ca.pem"}, "zenoh.tls_certificate"),
+                               ({"access_control": True}, "zenoh.access_control"),
+                               ({**tls, "listen": ["tcp/127.0.0.1:7447"]}, "zenoh.listen[0]")]:
+        with pytest.raises(ConfigError, match=key.replace("[", r"\[")):
+            from_dict({"devices": devices, "zenoh": zenoh_section})

@@ -101,6 +101,17 @@ class ZenohSection:
     """Endpoints of peers to connect to."""
     multicast: bool = False
     """Multicast scouting (off: unreliable on these networks and leaves loopback)."""
+    tls_root_ca: str = ""
+    """CA certificate (PEM) that issued every fleet member's TLS certificate. With tls_certificate and
+    tls_private_key: tls/ endpoints with mutual authentication (mTLS), no peer without a certificate of this CA
+    connects. Empty (the default): plain TCP. Relative paths are relative to the config file."""
+    tls_certificate: str = ""
+    """This car's TLS certificate (PEM), common name car<id>, issued by tls_root_ca."""
+    tls_private_key: str = ""
+    """The private key (PEM) of tls_certificate."""
+    access_control: bool = False
+    """With TLS: Zenoh access control lets a peer whose certificate names car<j> publish only under car j's keys,
+    for the ids of security.roster (and a fleet monitor, common name "monitor", only subscribe); all else denied."""
 
 
 @dataclass
@@ -327,9 +338,16 @@ def validate(cfg: CarConfig) -> CarConfig:
              "must differ from calibration.steering.channel")
     _require(1.0 <= cfg.loop.rate_hz <= 200.0, "loop.rate_hz", f"must be in [1, 200], got {cfg.loop.rate_hz}")
     _require(cfg.loop.status_period_s > 0, "loop.status_period_s", "must be > 0")
+    z = cfg.zenoh
+    tls = (z.tls_root_ca, z.tls_certificate, z.tls_private_key)
+    _require(all(tls) or not any(tls), "zenoh.tls_certificate",
+             "tls_root_ca, tls_certificate and tls_private_key go together (all set: mTLS; none: plain TCP)")
+    _require(all(tls) or not z.access_control, "zenoh.access_control", "needs TLS (zenoh.tls_root_ca, ...)")
     for key in ("listen", "connect"):
         for i, ep in enumerate(getattr(cfg.zenoh, key)):
             _require("/" in ep, f"zenoh.{key}[{i}]", f"expected an endpoint like tcp/127.0.0.1:7447, got {ep!r}")
+            _require(not all(tls) or ep.startswith("tls/"), f"zenoh.{key}[{i}]",
+                     f"with TLS configured every endpoint is tls/..., got {ep!r}")
     p = cfg.peers
     _require(p.stale_after_s > 0, "peers.stale_after_s", "must be > 0")
     _require(p.alive_after_s > 0, "peers.alive_after_s", "must be > 0")
@@ -377,10 +395,11 @@ def load_config(path: str | Path, car_id: int | None = None, controller: str | N
     cfg = from_dict(data)
     if cfg.policy.path and not Path(cfg.policy.path).is_absolute():
         cfg.policy.path = str((path.parent / cfg.policy.path).resolve())
-    for name in ("key_file", "roster"):
-        value = getattr(cfg.security, name)
+    for section, name in [("security", "key_file"), ("security", "roster"), ("zenoh", "tls_root_ca"),
+                          ("zenoh", "tls_certificate"), ("zenoh", "tls_private_key")]:
+        value = getattr(getattr(cfg, section), name)
         if value and not Path(value).is_absolute():
-            setattr(cfg.security, name, str((path.parent / value).resolve()))
+            setattr(getattr(cfg, section), name, str((path.parent / value).resolve()))
     return cfg
 
 

@@ -200,3 +200,53 @@ def provision_fleet(directory: str | Path, fleet: str, car_ids: list[int]) -> tu
     roster = directory / "roster.toml"
     roster.write_text(Roster(fleet, keys).to_toml())
     return files, roster
+
+
+def write_tls_certificates(directory: str | Path, common_names: list[str],
+                           days: int = 365) -> tuple[Path, dict[str, tuple[Path, Path]]]:
+    """A fleet CA and one certificate per common name (car<id>, monitor) under `directory`, for Zenoh mTLS
+    (config zenoh.tls_*): (CA certificate, name -> (certificate, private key)). P-256 keys; every certificate
+    also names localhost and 127.0.0.1. The HIL fleet and the tests use it; a real fleet may use its own CA."""
+    import datetime
+    import ipaddress
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    now = datetime.datetime.now(datetime.UTC)
+
+    def build(name: str, key: ec.EllipticCurvePrivateKey, issuer: x509.Name, ca: bool) -> x509.CertificateBuilder:
+        builder = (x509.CertificateBuilder().subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
+                   .issuer_name(issuer).public_key(key.public_key()).serial_number(x509.random_serial_number())
+                   .not_valid_before(now - datetime.timedelta(minutes=5))
+                   .not_valid_after(now + datetime.timedelta(days=days))
+                   .add_extension(x509.BasicConstraints(ca=ca, path_length=None), critical=True))
+        if not ca:
+            builder = builder.add_extension(x509.SubjectAlternativeName(
+                [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]), critical=False)
+        return builder
+
+    def write_key(path: Path, key: ec.EllipticCurvePrivateKey) -> None:
+        path.unlink(missing_ok=True)
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                       serialization.NoEncryption()))
+
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "marlcc fleet CA")])
+    ca_cert = build("marlcc fleet CA", ca_key, ca_name, True).sign(ca_key, hashes.SHA256())
+    ca_path = directory / "ca.pem"
+    ca_path.write_bytes(ca_cert.public_bytes(serialization.Encoding.PEM))
+    out = {}
+    for name in common_names:
+        key = ec.generate_private_key(ec.SECP256R1())
+        cert = build(name, key, ca_name, False).sign(ca_key, hashes.SHA256())
+        out[name] = (directory / f"{name}.pem", directory / f"{name}.tls.key")
+        out[name][0].write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+        write_key(out[name][1], key)
+    return ca_path, out

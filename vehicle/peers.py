@@ -233,7 +233,46 @@ def fuse_neighbour(msg: belief_codec.Belief, now_s: float, lap_m: float | None =
     return FusedNeighbour(msg.car_id, mean, cov, age, msg.accel_along_mps2, msg.target_speed_mps)
 
 
-def zenoh_config(listen: list[str], connect: list[str], multicast: bool) -> Any:
+@dataclass(frozen=True)
+class TransportSecurity:
+    """Zenoh mTLS (config zenoh.tls_*), and the access-control rules when zenoh.access_control is on."""
+
+    root_ca: str
+    certificate: str
+    private_key: str
+    access_control: dict[str, Any] | None = None
+
+
+MONITOR_COMMON_NAME = "monitor"
+
+
+def common_name(car_id: int) -> str:
+    """The common name of car `car_id`'s TLS certificate: what access control knows it by."""
+    return f"car{car_id}"
+
+
+def access_control_rules(fleet: str, car_ids: list[int]) -> dict[str, Any]:
+    """Zenoh access control (deny by default): each fleet member may declare subscribers on the fleet's keys and
+    receive its puts; car j (certificate common name car<j>) may put only under marlcc/<fleet>/car/<j>/."""
+    everything = [f"marlcc/{fleet}/**"]
+    rules = [{"id": "subscribe", "messages": ["declare_subscriber"], "flows": ["ingress", "egress"],
+              "permission": "allow", "key_exprs": everything},
+             {"id": "receive", "messages": ["put"], "flows": ["egress"], "permission": "allow",
+              "key_exprs": everything}]
+    subjects = [{"id": MONITOR_COMMON_NAME, "cert_common_names": [MONITOR_COMMON_NAME]}]
+    policies = [{"rules": ["subscribe", "receive"], "subjects": [MONITOR_COMMON_NAME]}]
+    for car_id in car_ids:
+        name = common_name(car_id)
+        rules.append({"id": f"{name}-publishes", "messages": ["put"], "flows": ["ingress"], "permission": "allow",
+                      "key_exprs": [f"marlcc/{fleet}/car/{car_id}/**"]})
+        subjects.append({"id": name, "cert_common_names": [name]})
+        policies.append({"rules": ["subscribe", "receive", f"{name}-publishes"], "subjects": [name]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+def zenoh_config(listen: list[str], connect: list[str], multicast: bool,
+                 transport: TransportSecurity | None = None) -> Any:
     import zenoh
 
     conf = zenoh.Config()
@@ -242,14 +281,33 @@ def zenoh_config(listen: list[str], connect: list[str], multicast: bool) -> Any:
     conf.insert_json5("connect/endpoints", json.dumps(connect))
     conf.insert_json5("scouting/multicast/enabled", "true" if multicast else "false")
     conf.insert_json5("scouting/delay", "0")
+    if transport is not None:
+        conf.insert_json5("transport/link/tls", json.dumps({
+            "root_ca_certificate": transport.root_ca, "enable_mtls": True,
+            "listen_certificate": transport.certificate, "listen_private_key": transport.private_key,
+            "connect_certificate": transport.certificate, "connect_private_key": transport.private_key,
+            "verify_name_on_connect": False,  # peers are named by their certificates' common names, not hosts
+        }))
+        if transport.access_control is not None:
+            conf.insert_json5("access_control", json.dumps(transport.access_control))
     return conf
+
+
+def transport_security(zenoh_section: Any, fleet: str, car_ids: list[int]) -> TransportSecurity | None:
+    """The TransportSecurity a car's [zenoh] section asks for (None: plain TCP)."""
+    z = zenoh_section
+    if not z.tls_root_ca:
+        return None
+    acl = access_control_rules(fleet, car_ids) if z.access_control else None
+    return TransportSecurity(z.tls_root_ca, z.tls_certificate, z.tls_private_key, acl)
 
 
 class PeerLink:
     """The car's Zenoh session: publish belief and status, receive the fleet's beliefs into a ring buffer."""
 
     def __init__(self, fleet: str, car_id: int, listen: list[str], connect: list[str], multicast: bool = False,
-                 buffer_size: int = 256, errors: ErrorLog | None = None) -> None:
+                 buffer_size: int = 256, errors: ErrorLog | None = None,
+                 transport: TransportSecurity | None = None) -> None:
         import zenoh
 
         self.fleet = fleet
@@ -259,7 +317,7 @@ class PeerLink:
         self.oversize = 0
         """Samples bigger than MAX_MESSAGE_BYTES, dropped in the callback."""
         self.errors = errors or ErrorLog()
-        self.session = zenoh.open(zenoh_config(listen, connect, multicast))
+        self.session = zenoh.open(zenoh_config(listen, connect, multicast, transport))
         self._belief_pub = self.session.declare_publisher(topics.BELIEF.key(fleet, car_id))
         self._status_pub = self.session.declare_publisher(topics.STATUS.key(fleet, car_id))
         self._sub = self.session.declare_subscriber(topics.BELIEF.subscription(fleet), self._on_sample)

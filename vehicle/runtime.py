@@ -27,7 +27,7 @@ from marlcc.vehicle.config import CarConfig
 from marlcc.vehicle.drivers import imu, maestro, ultrasonic
 from marlcc.vehicle.health import FrozenSignal, InputHealth
 from marlcc.vehicle.keys import load_security
-from marlcc.vehicle.peers import LinkEmulator, PeerLink, PeerTable
+from marlcc.vehicle.peers import LinkEmulator, PeerLink, PeerTable, transport_security
 from marlcc.vehicle.policy import OnnxPolicy
 from marlcc.vehicle.ratekeeper import RateKeeper, Tick
 from marlcc.vehicle.recorder import Recorder, dumps
@@ -166,8 +166,9 @@ class Runtime:
     def open(self) -> Runtime:
         cfg = self.cfg
         self.devices.start()
+        transport = transport_security(cfg.zenoh, cfg.car.fleet, sorted(self.security.roster.keys))
         self.link = PeerLink(cfg.car.fleet, cfg.car.id, cfg.zenoh.listen, cfg.zenoh.connect, cfg.zenoh.multicast,
-                             cfg.peers.buffer_size, self.table.errors)
+                             cfg.peers.buffer_size, self.table.errors, transport)
         if cfg.record.enabled:
             path = self._log_path or Path(cfg.record.directory) / (
                 f"car{cfg.car.id}-{datetime.now(UTC).strftime('%Y%m%dT%H%M%S')}.mcap")

@@ -36,9 +36,10 @@ class Ring(Scenario):
         self.num_agents, self.human_fraction = num_agents, human_fraction
         self.standstill_m, self.time_headway_s = 2.0, 0.6
         gap = circumference_m / num_agents - self.vehicle.length_m
-        # the spacing policy's equilibrium, up to the humans' IDM desired speed (a lower clip would leave every
-        # controller a constant spacing penalty: at N = 10 the equilibrium is 27.5 m/s)
-        self.target_speed_mps = float(np.clip((gap - self.standstill_m) / self.time_headway_s, 2.0, 30.0))
+        # the spacing policy's equilibrium (6.6 m/s at N = 22), capped at 15 m/s: 0.63 g of cornering on the
+        # 36.6 m radius. Fewer than ~14 cars leave gaps no speed the ring allows can close (N = 10 would need
+        # 27.5 m/s, 2.1 g), a spacing penalty that is the same for every controller.
+        self.target_speed_mps = float(np.clip((gap - self.standstill_m) / self.time_headway_s, 2.0, 15.0))
         self.idm = IdmParams(desired_speed_mps=30.0, time_headway_s=1.0, standstill_m=2.0, max_accel_mps2=1.0,
                              comfort_decel_mps2=1.5, accel_noise_mps2=0.2)
         self.leader_disturbance = leader_disturbance

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 
@@ -49,3 +50,82 @@ class FrozenSignal:
     @property
     def frozen(self) -> bool:
         return self.limit > 0 and self.repeats >= self.limit
+
+
+@dataclass
+class DeviceRate:
+    """Health of one serial device (or one beam) from its rates over a sliding window, openpilot-style.
+
+    `update(now, frames, bytes_total, errors_total)` is told each tick the arrival times of the valid frames
+    that came since the previous tick and the reader's byte and checksum-error counters. The device is
+    healthy when, over the last `window_s`, its valid frames come at between `min_fraction` and `max_factor`
+    times `expected_hz`, its bytes within `max_bytes_per_s` (what the line can carry) and its checksum errors
+    below `max_error_fraction` of its frames. A device that was unhealthy must then stay within bounds for a
+    whole window before it is healthy again: staleness needs a sustained rate, one sample does not reset it.
+    `refuse(now, reason)` marks it unhealthy from outside (a stuck or implausible reading).
+    """
+
+    expected_hz: float
+    window_s: float
+    min_fraction: float
+    max_factor: float
+    max_bytes_per_s: float
+    max_error_fraction: float
+    frames: deque = field(default_factory=deque)
+    """Arrival times of the valid frames within the window."""
+    counters: deque = field(default_factory=deque)
+    """(time, bytes_total, errors_total) samples within the window."""
+    state: str = "starting"
+    """ok | starting | low_rate | high_rate | byte_rate | errors | <a reason given to refuse>"""
+    within_since_s: float | None = None
+    """Since when every bound has held (None: not now)."""
+    first_s: float | None = None
+
+    def update(self, now_s: float, frame_times: list[float], bytes_total: int = 0, errors_total: int = 0) -> str:
+        if self.first_s is None:
+            self.first_s = now_s
+        self.frames.extend(frame_times)
+        self.counters.append((now_s, bytes_total, errors_total))
+        start = now_s - self.window_s
+        while self.frames and self.frames[0] <= start:
+            self.frames.popleft()
+        while len(self.counters) > 1 and self.counters[1][0] <= start:
+            self.counters.popleft()
+        problem = self._problem(now_s)
+        if problem is not None:
+            self.state, self.within_since_s = problem, None
+        else:
+            if self.within_since_s is None:
+                self.within_since_s = now_s
+            if self.state != "ok" and now_s - self.within_since_s >= self.window_s:
+                self.state = "ok"
+        return self.state
+
+    def _problem(self, now_s: float) -> str | None:
+        span = min(self.window_s, now_s - self.first_s) if self.first_s is not None else 0.0
+        if span < 0.5 * self.window_s:
+            return None if self.state == "ok" else "starting"
+        rate = len(self.frames) / span
+        t0, b0, e0 = self.counters[0]
+        _, b1, e1 = self.counters[-1]
+        if now_s > t0 and (b1 - b0) / max(now_s - t0, 0.5 * self.window_s) > self.max_bytes_per_s:
+            return "byte_rate"
+        if rate > self.max_factor * self.expected_hz:
+            return "high_rate"
+        if (e1 - e0) > self.max_error_fraction * max(len(self.frames), 1):
+            return "errors"
+        if rate < self.min_fraction * self.expected_hz:
+            return "low_rate"
+        return None
+
+    def refuse(self, now_s: float, reason: str) -> None:
+        """Unhealthy from outside (e.g. its values are stuck); recovery again needs a sustained good window."""
+        self.state, self.within_since_s = reason, None
+
+    def rate_hz(self, now_s: float) -> float:
+        span = min(self.window_s, now_s - self.first_s) if self.first_s is not None else 0.0
+        return len(self.frames) / span if span > 0 else 0.0
+
+    @property
+    def ok(self) -> bool:
+        return self.state == "ok"

@@ -5,6 +5,10 @@ arrival (before parsing), feeds it to the device's pure parser and queues the pa
 control loop to `drain`. When the port disappears (unplugged USB, closed pty) the read fails; the
 thread closes it, counts a reconnect and retries every `reconnect_s` until the path opens again.
 Nothing here raises into the control loop: failures are counted and visible in `health()`.
+
+`SerialWriter` survives a slow write: a write that times out (the OS buffer did not drain in time, e.g.
+under load) is counted as late and the port stays open; only a port that is gone, or `max_failures`
+failed writes in a row, is closed and reopened. `last_write_s` says how long the latest write took.
 """
 
 from __future__ import annotations
@@ -37,6 +41,8 @@ class PortHealth:
     """Failed attempts to (re)open the port."""
     last_rx_s: float | None
     """Clock time of the last parsed item, or None."""
+    bytes_read: int = 0
+    """Bytes read from the port (the health check compares their rate with what the baud rate carries)."""
 
 
 def open_port(port: str, baud: int, timeout_s: float) -> serial.Serial:
@@ -71,6 +77,7 @@ class SerialReader:
         self._serial: serial.Serial | None = None
         self.reconnects = 0
         self.open_errors = 0
+        self.bytes_read = 0
         self.last_rx_s: float | None = None
 
     def start(self) -> SerialReader:
@@ -98,7 +105,7 @@ class SerialReader:
     def health(self) -> PortHealth:
         s = self._stats()
         return PortHealth(self.port, self.connected, s.frames, s.checksum_errors, s.bytes_skipped,
-                          self.reconnects, self.open_errors, self.last_rx_s)
+                          self.reconnects, self.open_errors, self.last_rx_s, self.bytes_read)
 
     def _close(self) -> None:
         ser, self._serial = self._serial, None
@@ -128,6 +135,7 @@ class SerialReader:
             if not data:
                 continue
             arrival = self._clock()
+            self.bytes_read += len(data)
             items = self._feed(data)
             if items:
                 self.last_rx_s = arrival
@@ -137,16 +145,23 @@ class SerialReader:
 class SerialWriter:
     """Write commands to a device; on failure close, and reopen at most every `reconnect_s` (caller's clock)."""
 
-    def __init__(self, port: str, baud: int, reconnect_s: float = 0.5, timeout_s: float = 0.02) -> None:
+    def __init__(self, port: str, baud: int, reconnect_s: float = 0.5, timeout_s: float = 0.02,
+                 max_failures: int = 3) -> None:
         self.port = port
         self.baud = baud
         self._reconnect_s = reconnect_s
         self._timeout_s = timeout_s
+        self._max_failures = max_failures
         self._serial: serial.Serial | None = None
         self._next_open_s = -float("inf")
         self.writes = 0
         self.write_errors = 0
+        self.late_writes = 0
+        """Writes that timed out with the port kept open."""
         self.reconnects = 0
+        self.failures_in_row = 0
+        self.last_write_s = 0.0
+        """Wall time the latest write took (perf_counter)."""
 
     @property
     def connected(self) -> bool:
@@ -163,19 +178,36 @@ class SerialWriter:
 
     def write(self, data: bytes, now: float) -> bool:
         """Write all of `data`; False (counted) when the port is gone or the write failed."""
-        if not self.open(now):
-            self.write_errors += 1
-            return False
+        t0 = time.perf_counter()
         try:
-            self._serial.write(data)
-            self.writes += 1
-            return True
-        except (OSError, serial.SerialException, TypeError, AttributeError):
-            self.write_errors += 1
-            self.reconnects += 1
-            self.close()
-            self._next_open_s = now + self._reconnect_s
-            return False
+            if not self.open(now):
+                self.write_errors += 1
+                self.failures_in_row += 1
+                return False
+            try:
+                self._serial.write(data)
+                self.writes += 1
+                self.failures_in_row = 0
+                return True
+            except serial.SerialTimeoutException:
+                self.late_writes += 1
+                self.write_errors += 1
+                self.failures_in_row += 1
+                if self.failures_in_row >= self._max_failures:
+                    self._reopen_later(now)
+                return False
+            except (OSError, serial.SerialException, TypeError, AttributeError):
+                self.write_errors += 1
+                self.failures_in_row += 1
+                self._reopen_later(now)
+                return False
+        finally:
+            self.last_write_s = time.perf_counter() - t0
+
+    def _reopen_later(self, now: float) -> None:
+        self.reconnects += 1
+        self.close()
+        self._next_open_s = now + self._reconnect_s
 
     def close(self) -> None:
         ser, self._serial = self._serial, None

@@ -15,7 +15,7 @@ TRACK = tracks.testbed()
 @pytest.fixture(scope="module")
 def result() -> FleetResult:
     n = 3
-    world = World(TRACK, WorldConfig(cars=n, seed=5))
+    world = World(TRACK, WorldConfig(cars=n, seed=5, start_jitter_m=0.0, start_jitter_rad=0.0))  # on the grid
     rng = np.random.default_rng(0)
     records = [CarRecord(i) for i in range(n)]
     sigma = np.array([0.02, 0.01, 0.02, 0.05, 0.05])

@@ -28,12 +28,21 @@ def test_start_positions_even_and_clear_of_the_crossing():
     assert dist.min() > 0.75  # L/20 = 0.805 m is the best an even spacing of 5 allows
 
 
-def test_cars_are_randomized_and_start_on_the_centreline():
+def test_cars_are_randomized_and_start_near_their_grid_pose_not_on_it():
     w = World(TRACK, WorldConfig(seed=3))
     assert np.ptp(w.params.tau_speed_s) > 0 and np.ptp(w.params.friction_mu) > 0
+    assert np.allclose(w.grid_s, start_positions(TRACK, 5))
     s, d, e = TRACK.to_track(w.x[:, 0], w.x[:, 1], w.x[:, 2])
-    assert np.allclose(d, 0.0, atol=1e-9) and np.allclose(e, 0.0, atol=1e-9)
+    ds = (s - w.grid_s + TRACK.length_m / 2) % TRACK.length_m - TRACK.length_m / 2
+    cfg = w.config
+    assert np.abs(ds).max() <= cfg.start_jitter_m + 1e-6 and np.abs(d).max() <= cfg.start_jitter_m + 1e-6
+    assert np.abs(e).max() <= cfg.start_jitter_rad + 1e-6
+    assert np.abs(ds).min() > 0 and np.abs(d).min() > 0 and np.abs(e).min() > 0  # a real offset, every car
+    assert np.ptp(d) > 0.005 and np.ptp(e) > math.radians(0.5)  # drawn per car
     assert not w.collisions
+    still = World(TRACK, WorldConfig(seed=3, start_jitter_m=0.0, start_jitter_rad=0.0))
+    s, d, e = TRACK.to_track(still.x[:, 0], still.x[:, 1], still.x[:, 2])
+    assert np.allclose(d, 0.0, atol=1e-9) and np.allclose(e, 0.0, atol=1e-9)
 
 
 def test_step_is_the_shared_model_with_actuator_limits():

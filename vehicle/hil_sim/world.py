@@ -6,6 +6,11 @@ randomized parameters (`shared.model.randomize`), IMU biases and Maestro calibra
 found geometrically: footprint edges (`shared.sensors.box_edges`) against the track walls and against
 every other car's footprint. A car in contact stops where it is (the model has no contact dynamics);
 the event is counted. Ground truth of every step goes to a `TruthLog`; nothing here talks to a runtime.
+
+Cars start on a starting grid (`start_positions`, on the centreline): `grid_s` is what each car's config
+is told; the world places every car at a random offset from its grid pose (up to `start_jitter_m` along and
+across the track, `start_jitter_rad` in heading), as a person putting toy cars on their marks would, so
+a car's start belief is never the world's truth.
 """
 
 from __future__ import annotations
@@ -23,6 +28,8 @@ from marlcc.shared.xp import wrap_angle
 IMU_ACCEL_BIAS_STD_MPS2 = 0.02
 """1-sigma turn-on accelerometer bias drawn per car and axis (not in shared.sensors: only the emulator draws it)."""
 ULTRASONIC_DROPOUT = 0.02
+START_JITTER_M = 0.03
+START_JITTER_RAD = math.radians(3.0)
 """Probability that one ultrasonic reading is missing (no frame at all)."""
 
 
@@ -52,6 +59,10 @@ class WorldConfig:
     """1-sigma turn-on gyro bias per car and axis."""
     accel_bias_std_mps2: float = IMU_ACCEL_BIAS_STD_MPS2
     """1-sigma turn-on accelerometer bias per car and axis."""
+    start_jitter_m: float = START_JITTER_M
+    """Largest offset of a car's start from its grid position, along and across the track (uniform)."""
+    start_jitter_rad: float = START_JITTER_RAD
+    """Largest offset of a car's start heading from the grid's (uniform)."""
 
     def __post_init__(self) -> None:
         if self.cars < 1:
@@ -191,8 +202,12 @@ class World:
         self.params = model.randomize(config.params, self.rng, (n,), config.randomization)
         self.gyro_bias = self.rng.normal(0.0, config.gyro_bias_std_radps, size=(n, 3))
         self.accel_bias = self.rng.normal(0.0, config.accel_bias_std_mps2, size=(n, 3))
-        s0 = start_positions(track, n)
-        px, py, heading = track.to_world(s0, np.zeros(n))
+        self.grid_s = start_positions(track, n)
+        """[N] along-track grid position of every car (on the centreline, heading along it): the cars' configs."""
+        ds, dd = self.rng.uniform(-config.start_jitter_m, config.start_jitter_m, size=(2, n))
+        dpsi = self.rng.uniform(-config.start_jitter_rad, config.start_jitter_rad, size=n)
+        px, py, heading = track.to_world(self.grid_s + ds, dd)
+        heading = wrap_angle(heading + dpsi)
         self.x = np.stack([px, py, heading, np.zeros(n), np.zeros(n)], axis=-1)
         self.heading_at_power_on = heading.copy()
         self.command = np.zeros((n, model.CONTROL_DIM))

@@ -99,6 +99,10 @@ class Args:
     charges jerk, so larger noise makes standing still the best policy"""
     log_std_bounds: tuple[float, float] = (-5.0, 0.0)
     """the policy's log standard deviation is clamped to this range"""
+    noise_hold_steps: int = 1
+    """exploration noise held for this many steps (1: redrawn every step); the action is the actor's mean at each
+    step plus a noise drawn every k steps (as gSDE's sample frequency), so the car's jerk pays for exploration
+    once per k steps and an exploratory brake or push lasts long enough to change what happens"""
     pretrain_controller: str | None = None
     """imitate this classical controller (cacc) before PPO, a safe starting policy (None: start from scratch)"""
     pretrain_steps: int = 400
@@ -156,7 +160,8 @@ class Args:
             raise ValueError(f"pretrain_controller {self.pretrain_controller!r}: choose cacc, idm or None")
         if self.bc_coef > 0 and self.pretrain_controller is None:
             raise ValueError("bc_coef > 0 regularizes towards the pretrain controller: set pretrain_controller")
-        for name in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "total_env_steps"):
+        for name in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "total_env_steps",
+                     "noise_hold_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.total_env_steps < self.frames_per_iteration:
@@ -433,6 +438,8 @@ class Learner:
         self.episode_infos: dict[str, list[float]] = {}
         """the env's `final_*` summaries of those episodes"""
         self._running_return = torch.zeros(e.num_envs, device=self.device)
+        self._noise = torch.zeros(e.num_envs, e.num_agents, e.action_dim, device=self.device)
+        self._noise_age = torch.full((e.num_envs,), args.noise_hold_steps, dtype=torch.long, device=self.device)
         self._next = e.reset(seed=args.seed)
         self._credit_seconds = 0.0
         self.pretrained = False
@@ -546,7 +553,7 @@ class Learner:
             if want_hoods:
                 hoods.append(e.neighbourhoods(a.shapley_neighbourhood))
             dist = self.agent.actor.dist(obs)
-            action = dist.sample()
+            action = dist.mean + dist.stddev * self._exploration_noise()
             values = self.agent.value(state, obs)
             result = e.step(action.clamp(-1.0, 1.0) * scale)
             done = result.done.bool()
@@ -562,12 +569,22 @@ class Learner:
                          ("dones", done.float()), ("bootstrap", bootstrap), ("values", values), ("mask", mask)):
                 buf[k].append(v)
             self._track_episodes(result)
+            self._noise_age = torch.where(result.done.bool(), torch.full_like(self._noise_age, a.noise_hold_steps),
+                                          self._noise_age)
             self._next = result
             self.global_step += E
         rollout = Rollout(**{k: torch.stack(v) for k, v in buf.items()},
                           hoods=torch.stack(hoods) if hoods else None)
         next_value = self.agent.value(self._next.state, self._next.obs)
         return rollout, next_value
+
+    def _exploration_noise(self) -> torch.Tensor:
+        """[E, N, A] standard normal noise, redrawn per env every `noise_hold_steps` steps and at episode starts."""
+        fresh = self._noise_age >= self.args.noise_hold_steps
+        draw = torch.randn(self._noise.shape, generator=self.generator, device=self.device)
+        self._noise = torch.where(fresh.view(-1, 1, 1), draw, self._noise)
+        self._noise_age = torch.where(fresh, torch.ones_like(self._noise_age), self._noise_age + 1)
+        return self._noise
 
     def _track_episodes(self, result: StepResult) -> None:
         self._running_return += result.team_reward

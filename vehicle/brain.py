@@ -3,16 +3,30 @@
 `CarBrain` holds the estimator, the controller and the safety guard. The runtime feeds it what the
 drivers and peers gave this tick; `vehicle.replay` feeds it the same inputs from a log. Every input
 and output crosses as plain data (`Sample`, `Belief` messages, `Decision`), so the log holds all of it.
+
+What the brain adds for safety (`SafetyMonitor`), from the car's own sensors and the track map only:
+- the range brake's input: the raw front range against the wall range the map predicts at the car's pose,
+  spread over the pose uncertainty (`wall_range_spread`): nearer than the nearest predicted wall is an
+  obstacle; farther than the farthest one, most of the time, is a beam that sees through walls (implausible);
+- front-beam health over time (device health from the runtime, stuck or implausible readings);
+- estimator consistency: IMU updates rejected tick after tick (a stuck or wrong IMU, or a car that does not
+  move as commanded: a dead motor) -> `estimator_inconsistent`, held for `inconsistent_hold_s`;
+- actuator faults: while motor writes fail the prediction stops trusting the command (the Maestro holds
+  its last target until its serial timeout, then neutral) and the speed variance grows;
+- zero-speed odometry: commanded speed 0 for `zero_speed_after_s` and a quiet IMU (or none to ask) pin the
+  belief's speed and yaw rate to 0, so a stopped car's belief does not drift into the car behind.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from marlcc.shared import belief as belief_codec
+from marlcc.shared import estimation, sensors
 from marlcc.shared.model import curvature_from_steering
 from marlcc.vehicle import control, features
 from marlcc.vehicle.config import CarConfig
@@ -38,6 +52,12 @@ class Sample:
     """Rate at which the front range shrinks (from its last two readings)."""
     imu_age_s: float = math.inf
     ranges_age_s: float = math.inf
+    device_health: dict[str, str] = field(default_factory=dict)
+    """Device name (imu, ultrasonic.<mount>) -> its health state (`health.DeviceRate`: ok or why not)."""
+    front_rate_ok: bool = True
+    """front_closing_mps comes from two consecutive readings of one continuous target (no jump between them)."""
+    actuator_ok: bool = True
+    """The previous motor write went out, in time."""
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -46,7 +66,51 @@ class Sample:
     def from_dict(cls, d: dict) -> Sample:
         ages = {k: (math.inf if d[k] in (None, "inf") else float(d[k])) for k in ("imu_age_s", "ranges_age_s")}
         return cls(d["imu_accel_xy"], d["imu_gyro_z"], dict(d["ranges_new"]), dict(d["ranges_fresh"]),
-                   d["front_closing_mps"], **ages)
+                   d["front_closing_mps"], **ages, device_health=dict(d.get("device_health", {})),
+                   front_rate_ok=bool(d.get("front_rate_ok", True)), actuator_ok=bool(d.get("actuator_ok", True)))
+
+    def healthy(self, device: str) -> bool:
+        """The device is healthy (a device the runtime gave no health for counts as healthy: old logs)."""
+        return self.device_health.get(device, "ok") == "ok"
+
+
+LATERAL_MOUNTS = ("left", "right", "front_left", "front_right")
+FORWARD_MOUNTS = ("front", "front_left", "front_right")
+"""The beams the range brake watches."""
+FORWARD_CORRIDOR_M = 0.08
+"""An angled beam's obstacle counts when it lies within the car's half width plus this of the car's axis."""
+UNUSABLE = ("high_rate", "byte_rate", "errors", "stuck", "implausible")
+"""Beam health states whose readings the estimator does not take (a low rate still gives good readings)."""
+THROUGH_WALL_WINDOW = 10
+"""Front readings over which seeing through walls is judged (1 s at 10 Hz); more than half: implausible."""
+
+
+@dataclass
+class SafetyMonitor:
+    """Belief-free safety state of one car, updated every tick by `CarBrain` (see the module docstring)."""
+
+    time_s: float = 0.0
+    imu_rejects_in_row: int = 0
+    inconsistent_until_s: float = -math.inf
+    front_bad_since_s: float | None = None
+    through_wall: deque = field(default_factory=lambda: deque(maxlen=THROUGH_WALL_WINDOW))
+    zero_command_since_s: float | None = None
+    last_actuator_ok_s: float = 0.0
+    wall_min_m: float = sensors.ULTRASONIC_MAX_M
+    wall_max_m: float = sensors.ULTRASONIC_MAX_M
+    range_obstacle_m: float | None = None
+    range_closing_mps: float = 0.0
+    inconsistent_events: int = 0
+
+    def front_implausible(self) -> bool:
+        return len(self.through_wall) >= THROUGH_WALL_WINDOW // 2 and sum(self.through_wall) > len(
+            self.through_wall) // 2
+
+    def view(self) -> dict:
+        return {"range_obstacle_m": self.range_obstacle_m, "wall_min_m": round(self.wall_min_m, 3),
+                "wall_max_m": round(self.wall_max_m, 3), "front_implausible": self.front_implausible(),
+                "estimator_consistent": self.time_s >= self.inconsistent_until_s,
+                "inconsistent_events": self.inconsistent_events}
 
 
 @dataclass(frozen=True)
@@ -76,20 +140,68 @@ class CarBrain:
         self.guard_state = SafetyGuard(cfg.safety, self.params)
         self.applied = np.zeros(2)
         """u = [v_cmd, kappa_cmd] applied since the last command (drives the prediction)."""
+        self.written = np.zeros(2)
+        """The command of the latest motor write that went out (what the Maestro holds)."""
         self.prev_virtual = np.zeros(2)
         self.ahead: features.Ahead = features.NOTHING_AHEAD
         self.conflict = features.next_conflict(c.start_s_m, [], self.track, cfg.cacc.zone_m)
         self.fallbacks = 0
+        self.monitor = SafetyMonitor()
 
     # ------------------------------------------------------------------ estimate
     def estimate(self, dt: float, sample: Sample) -> None:
-        """UKF: predict under the applied command, then whatever sensors have new data (else predict only)."""
-        est = self.estimator
+        """UKF: predict under the applied command, then whatever sensors have new data (else predict only);
+        the consistency, actuator and zero-speed bookkeeping of `SafetyMonitor`."""
+        est, lim, mon = self.estimator, self.cfg.safety, self.monitor
+        mon.time_s += dt
+        if sample.actuator_ok:  # the command of the previous tick went out: the Maestro applies it
+            mon.last_actuator_ok_s = mon.time_s
+            self.written = self.applied.copy()
+        elif mon.time_s - mon.last_actuator_ok_s > lim.actuator_timeout_s:
+            self.written = np.zeros(2)  # the Maestro's serial timeout has sent its outputs home
+        self.applied = self.written
         est.predict(dt, self.applied)
+        if not sample.actuator_ok:
+            est.inflate_speed(lim.actuator_speed_std_mps**2 * dt)
         if sample.imu_accel_xy is not None and sample.imu_gyro_z is not None:
-            est.update_imu(np.asarray(sample.imu_accel_xy), sample.imu_gyro_z, self.applied)
-        if sample.ranges_new:
-            est.update_ranges(sample.ranges_new, self._ahead_for_estimator(dt))
+            mismatch = self._imu_mismatch(sample)
+            result = est.update_imu(np.asarray(sample.imu_accel_xy), sample.imu_gyro_z, self.applied)
+            mon.imu_rejects_in_row = mon.imu_rejects_in_row + 1 if result.used == 0 or mismatch else 0
+            if mon.imu_rejects_in_row >= lim.imu_reject_ticks:
+                if mon.time_s >= mon.inconsistent_until_s:
+                    mon.inconsistent_events += 1
+                mon.inconsistent_until_s = mon.time_s + lim.inconsistent_hold_s
+        ranges = {m: r for m, r in sample.ranges_new.items()
+                  if sample.device_health.get(f"ultrasonic.{m}", "ok") not in UNUSABLE
+                  and not (m == "front" and mon.front_implausible())}
+        if ranges:
+            est.update_ranges(ranges, self._ahead_for_estimator(dt))
+        if self._zero_speed(sample):
+            est.update_zero_speed()
+
+    def _imu_mismatch(self, sample: Sample) -> bool:
+        """The IMU disagrees with what the belief and the command predict it reads (before the update): the
+        along-track acceleration (limited as the motor limits it) or the yaw rate, beyond the config's bounds."""
+        lim, p = self.cfg.safety, self.params
+        pred = estimation.hx_imu(self.estimator.mean, self.applied, p)
+        accel = min(max(float(pred[0]), -p.max_accel_mps2), p.max_accel_mps2)
+        return (abs(sample.imu_accel_xy[0] - accel) > lim.imu_accel_mismatch_mps2
+                or abs(sample.imu_gyro_z - float(pred[2])) > lim.imu_gyro_mismatch_radps)
+
+    def _zero_speed(self, sample: Sample) -> bool:
+        """Commanded 0 long enough for the car to have stopped, the motor writes going out, the IMU quiet."""
+        lim, mon = self.cfg.safety, self.monitor
+        if self.applied[0] > 0.0 or not sample.actuator_ok:
+            mon.zero_command_since_s = None
+            return False
+        if mon.zero_command_since_s is None:
+            mon.zero_command_since_s = mon.time_s
+        if mon.time_s - mon.zero_command_since_s < lim.zero_speed_after_s:
+            return False
+        if sample.imu_accel_xy is None or sample.imu_gyro_z is None or not sample.healthy("imu"):
+            return True  # no IMU to ask: the command (and the Maestro's neutral) is all the odometry there is
+        return (abs(sample.imu_gyro_z) < lim.quiet_gyro_radps
+                and max(abs(a) for a in sample.imu_accel_xy) < lim.quiet_accel_mps2)
 
     def _ahead_for_estimator(self, dt: float) -> AheadCar | None:
         a = self.ahead
@@ -119,7 +231,58 @@ class CarBrain:
                                          sample.ranges_fresh.get("front"), est.expected_wall_range.get("front"),
                                          sample.front_closing_mps, est.noise.range_std_m)
         self.conflict = features.next_conflict(float(own[0]), neighbours, self.track, self.cfg.cacc.zone_m)
+        self._range_obstacle(sample)
         return neighbours
+
+    def wall_range_spread(self, mounts: tuple[str, ...] = ("front",)) -> dict[str, tuple[float, float]]:
+        """Mount -> (nearest, farthest) wall range the map predicts over the pose uncertainty: the belief mean
+        moved by +-2 std (floored by safety.wall_pose_std_m / wall_heading_std_rad) along s, d and heading."""
+        est, lim = self.estimator, self.cfg.safety
+        std = est.std()
+        spread = 2.0 * np.array([max(std[0], lim.wall_pose_std_m), max(std[1], lim.wall_pose_std_m),
+                                 max(std[2], lim.wall_heading_std_rad)])
+        poses = np.repeat(est.mean[None, :], 7, axis=0)
+        for i in range(3):
+            poses[1 + 2 * i, i] += spread[i]
+            poses[2 + 2 * i, i] -= spread[i]
+        walls = est.expected_ranges(poses, list(mounts))
+        return {m: (float(walls[:, k].min()), float(walls[:, k].max())) for k, m in enumerate(mounts)}
+
+    def _range_obstacle(self, sample: Sample) -> None:
+        """The range brake's obstacle from the raw forward ranges and the map, and the front beam's plausibility.
+
+        The front beam: a range nearer than the nearest predicted wall (less a margin) is an obstacle at that
+        gap, closing at the range's rate (at the own speed when the target just appeared). The angled beams
+        (front_left, front_right) guard the front corners: a reading nearer than their walls whose point lies
+        within the car's width (plus FORWARD_CORRIDOR_M) is an obstacle at its forward distance, closing at
+        the own speed (taken as standing)."""
+        mon, lim, est = self.monitor, self.cfg.safety, self.estimator
+        mounts = tuple(m for m in FORWARD_MOUNTS if m in sample.ranges_fresh and m in est.mounts)
+        mon.range_obstacle_m, mon.range_closing_mps = None, 0.0
+        own = max(float(est.mean[3]), 0.0)
+        if mounts:
+            spread = self.wall_range_spread(mounts)
+            for m in mounts:
+                r, (wall_min, wall_max) = sample.ranges_fresh[m], spread[m]
+                if m == "front":
+                    mon.wall_min_m, mon.wall_max_m = wall_min, wall_max
+                    if m in sample.ranges_new and wall_max < sensors.ULTRASONIC_MAX_M - 0.5:
+                        mon.through_wall.append(r > wall_max + 3.0 * lim.range_obstacle_margin_m)
+                if not (r < sensors.ULTRASONIC_MAX_M and r < wall_min - lim.range_obstacle_margin_m):
+                    continue
+                mount = est.mounts[m]
+                ahead = mount.x_m - self.params.length_m / 2 + r * math.cos(mount.yaw_rad)
+                side = mount.y_m + r * math.sin(mount.yaw_rad)
+                if m != "front" and abs(side) > self.params.width_m / 2 + FORWARD_CORRIDOR_M:
+                    continue
+                closing = (sample.front_closing_mps if sample.front_rate_ok else own) if m == "front" else own
+                if mon.range_obstacle_m is None or ahead < mon.range_obstacle_m:
+                    mon.range_obstacle_m, mon.range_closing_mps = max(ahead, 0.0), closing
+        front_ok = sample.healthy("ultrasonic.front") and not mon.front_implausible()
+        if front_ok:
+            mon.front_bad_since_s = None
+        elif mon.front_bad_since_s is None:
+            mon.front_bad_since_s = mon.time_s
 
     # ------------------------------------------------------------------ decide
     def observation(self, neighbours: list[FusedNeighbour], sample: Sample) -> np.ndarray:
@@ -153,10 +316,20 @@ class CarBrain:
 
     # ------------------------------------------------------------------ guard
     def guard_inputs(self, sample: Sample) -> GuardInputs:
+        mon = self.monitor
+        lateral = [f"ultrasonic.{m}" for m in LATERAL_MOUNTS if m in self.cfg.devices.ultrasonic]
         return GuardInputs(
             speed_mps=float(self.estimator.mean[3]), estimator_valid=self.valid(), imu_age_s=sample.imu_age_s,
             ranges_age_s=sample.ranges_age_s, ahead_gap_m=self.ahead.gap_m if self.ahead.present else None,
             ahead_closing_mps=self.ahead.closing_speed_mps,
+            range_obstacle_m=mon.range_obstacle_m, range_closing_mps=mon.range_closing_mps,
+            front_range_m=sample.ranges_fresh.get("front"),
+            front_ok=mon.front_bad_since_s is None,
+            front_bad_s=0.0 if mon.front_bad_since_s is None else mon.time_s - mon.front_bad_since_s,
+            imu_ok=sample.healthy("imu"),
+            lateral_ok=not lateral or any(sample.healthy(d) for d in lateral),
+            actuator_ok=sample.actuator_ok,
+            estimator_consistent=mon.time_s >= mon.inconsistent_until_s,
         )
 
     def guard(self, decision: Decision, sample: Sample, dt: float) -> GuardedCommand:

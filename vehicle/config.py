@@ -61,6 +61,10 @@ class DevicesSection:
     ultrasonic: dict[str, str] = field(default_factory=dict)
     """Mount name (shared.sensors.MOUNT_NAMES) -> serial port of that range finder. Missing mounts are not used."""
     ultrasonic_baud: int = 9600
+    imu_rate_hz: float = 100.0
+    """Packets of each type (acceleration, angular rate, angles) the IMU is set to send per second (health)."""
+    ultrasonic_rate_hz: float = 10.0
+    """Readings per second each range finder sends (health)."""
     reconnect_s: float = 0.5
     """Pause between attempts to reopen a port that disappeared."""
 
@@ -176,10 +180,9 @@ class CaccSection:
 class SafetySection:
     imu_stale_s: float = 0.3
     """No valid IMU sample for this long -> controlled stop."""
-    imu_frozen_samples: int = 0
+    imu_frozen_samples: int = 25
     """This many bit-identical IMU packets in a row (accel and gyro both) mean a stuck IMU: its samples stop
-    counting as valid, so after imu_stale_s the car stops under control (0: no check, the default: with it
-    on, the HIL fleet's queue behind the stopped car bumped at creeping speed; see README)."""
+    counting as valid and the car stops under control (0: no check)."""
     ranges_stale_s: float = 1.0
     """No valid range from any ultrasonic sensor for this long -> controlled stop."""
     max_position_std_m: float = 0.5
@@ -196,6 +199,54 @@ class SafetySection:
     """Largest change of the speed set-point per second."""
     steer_rate_radps: float = 6.0
     """Largest change of the steering angle per second."""
+    rate_window_s: float = 1.0
+    """Device health: rates are counted over this window; a device that was unhealthy is healthy again only
+    after a whole window at its rate (one sample does not revive it)."""
+    min_rate_fraction: float = 0.5
+    """A device sending fewer valid frames than this fraction of devices.*_rate_hz is unhealthy."""
+    max_rate_factor: float = 2.0
+    """A device sending more valid frames than this multiple of its rate is unhealthy (implausible)."""
+    max_byte_rate_factor: float = 1.2
+    """A device delivering more bytes per second than this multiple of what its baud rate can carry is unhealthy."""
+    max_error_fraction: float = 0.3
+    """A device whose checksum errors are more than this fraction of its frames (over the window) is unhealthy."""
+    stop_reaction_s: float = 0.15
+    """Reaction time (range period + actuator lag) allowed for when capping the speed to stop within the gap."""
+    front_stuck_samples: int = 20
+    """This many identical front ranges in a row (below the sensor's maximum) while moving: the beam is stuck."""
+    front_degraded_speed_mps: float = 0.2
+    """Front beam unhealthy: crawl at most this fast for front_degraded_s, then stop under control."""
+    front_degraded_s: float = 2.0
+    """How long the car may crawl without a healthy front beam before the controlled stop."""
+    range_obstacle_margin_m: float = 0.1
+    """A forward range shorter than the nearest wall the map predicts (over the pose uncertainty) by more than
+    this is an obstacle for the range brake; one longer than the farthest by 3x this sees through a wall."""
+    wall_pose_std_m: float = 0.03
+    """Floor of the position std used to spread the predicted wall range (along and across track)."""
+    wall_heading_std_rad: float = 0.05
+    """Floor of the heading std used to spread the predicted wall range."""
+    actuator_late_s: float = 0.05
+    """A motor write that takes longer than this is late (an actuator fault for that tick)."""
+    actuator_timeout_s: float = 0.5
+    """The Maestro's serial timeout setting: with no successful write for this long its outputs are neutral."""
+    actuator_speed_std_mps: float = 0.5
+    """While the actuator is faulted the belief's speed variance grows by this squared per second."""
+    imu_reject_ticks: int = 4
+    """This many ticks in a row with the IMU update rejected (NIS gate) or beyond the mismatch bounds below: the
+    estimator is inconsistent with the IMU (stuck or wrong IMU, or a car that does not move as commanded: a dead
+    motor) -> controlled stop."""
+    imu_accel_mismatch_mps2: float = 1.0
+    """IMU along-track acceleration this far from what the belief and the command predict counts as rejected."""
+    imu_gyro_mismatch_radps: float = 0.3
+    """IMU yaw rate this far from the belief's counts as rejected."""
+    inconsistent_hold_s: float = 2.0
+    """The estimator_inconsistent stop holds this long after the IMU agrees again."""
+    zero_speed_after_s: float = 1.0
+    """Commanded speed 0 for this long and a quiet IMU (or none to ask): the belief takes speed and yaw rate 0."""
+    quiet_gyro_radps: float = 0.05
+    """|yaw rate| the IMU may show and still be quiet."""
+    quiet_accel_mps2: float = 0.3
+    """|body acceleration x, y| the IMU may show and still be quiet."""
 
 
 @dataclass
@@ -325,7 +376,7 @@ def validate(cfg: CarConfig) -> CarConfig:
     for name in d.ultrasonic:
         _require(name in sensors.MOUNT_NAMES, f"devices.ultrasonic.{name}",
                  f"unknown mount; known: {', '.join(sensors.MOUNT_NAMES)}")
-    for key in ("imu_baud", "motor_baud", "ultrasonic_baud"):
+    for key in ("imu_baud", "motor_baud", "ultrasonic_baud", "imu_rate_hz", "ultrasonic_rate_hz"):
         _require(getattr(d, key) > 0, f"devices.{key}", "must be > 0")
     _require(d.reconnect_s > 0, "devices.reconnect_s", "must be > 0")
     for name in ("steering", "throttle"):

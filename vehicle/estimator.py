@@ -36,6 +36,8 @@ CHI2_999 = (10.828, 13.816, 16.266, 18.467, 20.515, 22.458, 24.322, 26.124)
 EIGEN_FLOOR = 1e-9
 AMBIGUOUS_RANGE_STD_M = 0.15
 """A beam whose predicted range spreads more than this over the sigma points is not used (see `_update`)."""
+ZERO_SPEED_STD = 0.01
+"""1-sigma of the zero-speed pseudo-measurement (m/s for the speed, rad/s for the yaw rate)."""
 WALLS_REUSE_M = 0.15
 WALLS_REUSE_RAD = 0.05
 
@@ -78,6 +80,7 @@ class EstimatorCounters:
     ranges_ambiguous: int = 0
     gap_updates: int = 0
     pd_repairs: int = 0
+    zero_speed_updates: int = 0
 
 
 def _nearest_pd(P: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -239,6 +242,28 @@ class BeliefEstimator:
         """Sigma points of the current x, P (those of the prediction if no update came since)."""
         sigmas, self._fresh_sigmas = self._fresh_sigmas, None
         return sigmas if sigmas is not None else self.ukf.points_fn.sigma_points(self.ukf.x, self.ukf.P)
+
+    def inflate_speed(self, var_mps2: float) -> None:
+        """Add var to the speed variance (the command is not known to have reached the motor)."""
+        self.ukf.P[3, 3] += var_mps2
+        self._fresh_sigmas = None
+
+    def update_zero_speed(self, std_mps: float = ZERO_SPEED_STD) -> GateResult:
+        """Zero-speed pseudo-measurement: speed and yaw rate are 0 (a stopped car; ungated, it is not a sensor)."""
+        sigmas = self._sigma_points()
+        sigmas_h = sigmas[:, 3:5]
+        R = np.full(2, std_mps**2)
+        Wm, Wc = self.ukf.Wm, self.ukf.Wc
+        zp, S = self._unscented(sigmas_h, Wm, Wc, np.diag(R))
+        dx = self.residual_x(sigmas, self.ukf.x)
+        K = ((dx * Wc[:, None]).T @ (sigmas_h - zp)) @ np.linalg.inv(S)
+        y = -zp
+        self.ukf.x = self.add_x(self.ukf.x, K @ y)
+        self.ukf.P = self.ukf.P - K @ S @ K.T
+        self._repair()
+        self._fresh_sigmas = None
+        self.counters.zero_speed_updates += 1
+        return GateResult(2, 0, float(y @ np.linalg.solve(S, y)))
 
     def update_imu(self, accel_xy_mps2: np.ndarray, yaw_rate_radps: float, u: np.ndarray) -> GateResult:
         """IMU: body acceleration (x, y; gravity removed) and yaw rate, against `hx_imu` under command u."""

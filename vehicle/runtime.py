@@ -25,7 +25,7 @@ from marlcc.shared import sensors
 from marlcc.vehicle.brain import CarBrain, Decision, Sample
 from marlcc.vehicle.config import CarConfig
 from marlcc.vehicle.drivers import imu, maestro, ultrasonic
-from marlcc.vehicle.health import FrozenSignal, InputHealth
+from marlcc.vehicle.health import DeviceRate, FrozenSignal, InputHealth
 from marlcc.vehicle.keys import load_security
 from marlcc.vehicle.peers import LinkEmulator, PeerLink, PeerTable, transport_security
 from marlcc.vehicle.policy import OnnxPolicy
@@ -34,6 +34,8 @@ from marlcc.vehicle.recorder import Recorder, dumps
 from marlcc.vehicle.safety import GuardedCommand, neutral_command
 
 log = logging.getLogger("marlcc.vehicle")
+FRONT_JUMP_M = 0.3
+"""Two consecutive front ranges further apart than this are two different targets: no range rate from them."""
 STAGES = ("drivers", "ukf", "publish", "fusion", "policy", "linearization", "guard", "actuate", "record")
 
 
@@ -82,6 +84,20 @@ class Devices:
         """Packet type -> its frozen-signal counter; empty when the check is off (nothing added to the tick)."""
         self.imu_frozen_ticks = 0
         """Ticks whose IMU packets were refused as frozen (status: devices.imu.frozen_ticks)."""
+        s = cfg.safety
+
+        def rate(hz: float, baud: int) -> DeviceRate:
+            return DeviceRate(hz, s.rate_window_s, s.min_rate_fraction, s.max_rate_factor,
+                              s.max_byte_rate_factor * baud / 10.0, s.max_error_fraction)
+
+        self.rates = {"imu": rate(d.imu_rate_hz, d.imu_baud),
+                      **{f"ultrasonic.{m}": rate(d.ultrasonic_rate_hz, d.ultrasonic_baud) for m in self.ranges}}
+        """Device -> its rate health (`health.DeviceRate`)."""
+        self.front_frozen = FrozenSignal(s.front_stuck_samples)
+        """Identical front ranges in a row while moving (a stuck beam)."""
+        self.front_rate_ok = False
+        self.actuator_ok = True
+        """The latest motor write went out in time (set by Runtime.actuate)."""
 
     def start(self) -> None:
         self.imu.start()
@@ -97,12 +113,18 @@ class Devices:
     def health(self) -> dict[str, Any]:
         out = {"imu": {**self.imu.health().__dict__, "frozen_ticks": self.imu_frozen_ticks},
                "motor": {"port": self.motor.port, "connected": self.motor.connected, "writes": self.motor.writes,
-                         "write_errors": self.motor.write_errors}}
+                         "write_errors": self.motor.write_errors, "late_writes": self.motor.late_writes,
+                         "reconnects": self.motor.reconnects, "actuator_ok": self.actuator_ok,
+                         "last_write_ms": round(1e3 * self.motor.last_write_s, 3)}}
         out.update({f"ultrasonic.{m}": p.health().__dict__ for m, p in self.ranges.items()})
+        for name, r in self.rates.items():
+            out[name].update(state=r.state, rate_hz=round(r.rate_hz(r.counters[-1][0]) if r.counters else 0.0, 2))
         return out
 
-    def sample(self, now_s: float, health: InputHealth, ranges_stale_s: float) -> Sample:
-        out = Sample()
+    def sample(self, now_s: float, health: InputHealth, ranges_stale_s: float, moving: bool = True) -> Sample:
+        """What the devices gave since the previous tick, with every device's health (`moving`: the car is
+        commanded to move, so a beam that repeats itself is stuck)."""
+        out = Sample(actuator_ok=self.actuator_ok)
         packets = self.imu.drain()
         for _, p in packets:
             if p.kind in self.imu_frozen:
@@ -115,22 +137,43 @@ class Devices:
             out.imu_accel_xy = np.mean(np.asarray(accel)[:, :2], axis=0).tolist()
             out.imu_gyro_z = float(np.mean(gyro))
             health.update("imu", max(t for t, _ in packets))
+        port_health = self.imu.health()
+        self.rates["imu"].update(now_s, [t for t, p in packets if p.kind == imu.TYPE_ACCEL], port_health.bytes_read,
+                                 port_health.checksum_errors)
+        if frozen:
+            self.rates["imu"].refuse(now_s, "frozen")
         for mount, port in self.ranges.items():
-            readings = [(t, mm) for t, mm in port.drain() if mm > 0]  # 0: no echo (A02YYUW)
+            items = port.drain()
+            port_health = port.health()
+            self.rates[f"ultrasonic.{mount}"].update(now_s, [t for t, _ in items], port_health.bytes_read,
+                                                     port_health.checksum_errors)
+            readings = [(t, mm) for t, mm in items if mm > 0]  # 0: no echo (A02YYUW)
             if readings:
                 t, mm = readings[-1]
                 rng = min(max(mm / 1000.0, sensors.ULTRASONIC_MIN_M), sensors.ULTRASONIC_MAX_M)
-                if mount == "front" and mount in self.latest_range:
-                    t_prev, prev = self.latest_range[mount]
-                    self.front_closing_mps = (prev - rng) / (t - t_prev) if t > t_prev else 0.0
+                if mount == "front":
+                    self._front_reading(t, mm, rng, moving)
                 self.latest_range[mount] = (t, rng)
                 out.ranges_new[mount] = rng
                 health.update("ranges", t)
+        if "front" in self.ranges and self.front_frozen.frozen:
+            self.rates["ultrasonic.front"].refuse(now_s, "stuck")
+        out.device_health = {name: r.state for name, r in self.rates.items()}
+        out.front_rate_ok = self.front_rate_ok
         out.ranges_fresh = {m: r for m, (t, r) in self.latest_range.items() if now_s - t <= ranges_stale_s}
         out.front_closing_mps = self.front_closing_mps if "front" in out.ranges_fresh else 0.0
         out.imu_age_s = health.age("imu", now_s)
         out.ranges_age_s = health.age("ranges", now_s)
         return out
+
+    def _front_reading(self, t: float, mm: int, rng: float, moving: bool) -> None:
+        """Range rate of the front beam (from one continuous target only) and its stuck check."""
+        if "front" in self.latest_range:
+            t_prev, prev = self.latest_range["front"]
+            self.front_closing_mps = (prev - rng) / (t - t_prev) if t > t_prev else 0.0
+            self.front_rate_ok = 0.0 < t - t_prev < 0.3 and abs(prev - rng) < FRONT_JUMP_M
+        if moving and rng < sensors.ULTRASONIC_MAX_M:  # the maximum repeats whenever nothing is in range
+            self.front_frozen.observe((mm,))
 
 
 class Runtime:
@@ -200,7 +243,8 @@ class Runtime:
         """One control period. Each stage's compute time lands in `last_stages` and in the log."""
         w = self.watch
         w.start()
-        sample = self.devices.sample(t.now_s, self.health, self.cfg.safety.ranges_stale_s)
+        sample = self.devices.sample(t.now_s, self.health, self.cfg.safety.ranges_stale_s,
+                                     moving=self.last_command.speed_mps > 0.05)
         w.lap("drivers")
         self.brain.estimate(t.dt_s, sample)
         w.lap("ukf")
@@ -243,11 +287,15 @@ class Runtime:
         return decision
 
     def actuate(self, command: GuardedCommand, now_s: float) -> None:
-        self.devices.motor.command(command.steering_rad, command.speed_mps, now_s)
+        motor = self.devices.motor
+        sent = motor.command(command.steering_rad, command.speed_mps, now_s)
+        self.devices.actuator_ok = sent and motor.last_write_s <= self.cfg.safety.actuator_late_s
         if self.first_command_s is None:
             self.first_command_s = now_s
         if command.state != self._last_state:  # logged once per burst, not every tick
-            log.warning("guard: %s -> %s", self._last_state, command.state)
+            unhealthy = {n: r.state for n, r in self.devices.rates.items() if r.state != "ok"}
+            log.warning("guard: %s -> %s (unhealthy devices: %s; %s)", self._last_state, command.state,
+                        unhealthy or "none", self.brain.monitor.view())
             self._last_state = command.state
         self.last_command = command
 
@@ -289,6 +337,7 @@ class Runtime:
                       "accepted": self.table.accepted, "restarts": self.table.restarts,
                       "errors": self.table.errors.counts, "signed": self.security.signer is not None},
             "inputs": self.health.view(t.now_s),
+            "safety": self.brain.monitor.view(),
             "estimator": est.counters.__dict__,
             "devices": self.devices.health(),
         }

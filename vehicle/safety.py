@@ -2,13 +2,21 @@
 
 In order (the first that applies names the guard state):
 1. non-finite command -> controlled stop (`nonfinite`), counted;
-2. estimator invalid (`SafetySection.max_position_std_m`) or inputs stale (`imu_stale_s`,
-   `ranges_stale_s`) -> controlled stop: the speed set-point ramps down at `stop_decel_mps2`, the
-   steering holds its last value (a car on a loop that straightened its wheels would leave the lane);
-3. time to collision below `ttc_brake_s`, or a gap below `min_gap_m`, to what is ahead (the believed
-   car ahead fused with the front range, or an obstacle only the front range sees, closing at the
-   range rate: `features.find_ahead`) -> brake: set-point 0 at once (an emergency bypasses the speed
-   rate limit), whatever the state;
+2. a reason to stop -> controlled stop: the speed set-point ramps down at `stop_decel_mps2`, the steering
+   holds its last value (a car on a loop that straightened its wheels would leave the lane). Reasons, in
+   order: the last motor write failed or was late (`actuator_fault`); the estimator is invalid
+   (`max_position_std_m`) or inconsistent with the IMU (`estimator_inconsistent`: IMU updates rejected
+   tick after tick); the IMU is stale or unhealthy (`imu_stale`, `imu_fault`: wrong rate, frozen, garbage);
+   no healthy side or angled beam to keep the lane with (`ranges_stale`, `ranges_fault`); the front beam
+   unhealthy for longer than `front_degraded_s` (`front_fault`); before that the car crawls at
+   `front_degraded_speed_mps` (`front_degraded`);
+3. collision braking, whatever the state, set-point 0 at once (an emergency bypasses the speed rate limit):
+   first on the raw front range (`range_min_gap`, `range_ttc`): an obstacle is a forward range shorter
+   than the nearest wall the track map predicts at the car's pose (`vehicle.brain`), closing at the
+   range's own rate; a range below `min_gap_m` brakes even where the map predicts a wall. This is the
+   last line of defence and uses no belief of any other car. Then on the believed car ahead, fused with
+   the front range (`min_gap`, `ttc_brake`). Beliefs may add caution, never remove it: the nearer of
+   the two gaps also caps the speed set-point at what stops within it at `stop_decel_mps2`;
 4. always: speed in [0, max_speed], wheel angle within the servo end stop, steering rate limit
    `steer_rate_radps`, speed rise limit `speed_rate_mps2`.
 On exit the runtime sends neutral (`neutral_command`).
@@ -23,7 +31,12 @@ from marlcc.shared.model import VehicleParams
 from marlcc.vehicle.config import SafetySection
 
 OK = "ok"
-STATES = ("ok", "nonfinite", "estimator_invalid", "imu_stale", "ranges_stale", "ttc_brake", "min_gap")
+STOP_REASONS = ("actuator_fault", "estimator_invalid", "estimator_inconsistent", "imu_stale", "imu_fault",
+                "ranges_stale", "ranges_fault", "front_fault")
+CREEP_MPS = 0.05
+"""A stopping speed below this is 0 (no creeping up to the car ahead)."""
+BRAKES = ("range_min_gap", "range_ttc", "min_gap", "ttc_brake")
+STATES = ("ok", "nonfinite", *STOP_REASONS, "front_degraded", *BRAKES)
 
 
 @dataclass(frozen=True)
@@ -39,6 +52,24 @@ class GuardInputs:
     """Gap to whatever is ahead (`features.find_ahead`: the believed car, fused with the front range, or what
     the front range alone sees closer than the walls explain), None if nothing."""
     ahead_closing_mps: float = 0.0
+    range_obstacle_m: float | None = None
+    """Gap to an obstacle the raw front range sees nearer than the map's walls (None: none), independent of beliefs."""
+    range_closing_mps: float = 0.0
+    """Rate at which that range shrinks."""
+    front_range_m: float | None = None
+    """The raw front range (None: no fresh reading); below min_gap_m it brakes whatever the map says."""
+    front_ok: bool = True
+    """The front beam is healthy (rate, plausibility)."""
+    front_bad_s: float = 0.0
+    """How long it has been unhealthy."""
+    imu_ok: bool = True
+    """The IMU is healthy (rate, errors, not frozen)."""
+    lateral_ok: bool = True
+    """At least one side or angled beam is healthy."""
+    actuator_ok: bool = True
+    """The last motor write went out in time."""
+    estimator_consistent: bool = True
+    """The IMU agrees with the belief (not rejected tick after tick)."""
 
 
 @dataclass(frozen=True)
@@ -62,13 +93,46 @@ class SafetyGuard:
 
     def reason_to_stop(self, g: GuardInputs) -> str | None:
         lim = self.limits
-        if not g.estimator_valid:
-            return "estimator_invalid"
-        if g.imu_age_s > lim.imu_stale_s:
-            return "imu_stale"
-        if g.ranges_age_s > lim.ranges_stale_s:
-            return "ranges_stale"
+        checks = (
+            (not g.actuator_ok, "actuator_fault"),
+            (not g.estimator_valid, "estimator_invalid"),
+            (not g.estimator_consistent, "estimator_inconsistent"),
+            (g.imu_age_s > lim.imu_stale_s, "imu_stale"),
+            (not g.imu_ok, "imu_fault"),
+            (g.ranges_age_s > lim.ranges_stale_s, "ranges_stale"),
+            (not g.lateral_ok, "ranges_fault"),
+            (not g.front_ok and g.front_bad_s >= lim.front_degraded_s, "front_fault"),
+        )
+        return next((reason for bad, reason in checks if bad), None)
+
+    def collision_brake(self, g: GuardInputs) -> str | None:
+        """Which collision brake applies, the belief-free range brake first (None: none)."""
+        lim = self.limits
+        if g.front_range_m is not None and g.front_range_m < lim.min_gap_m:
+            return "range_min_gap"
+        if g.range_obstacle_m is not None:
+            if g.range_obstacle_m < lim.min_gap_m:
+                return "range_min_gap"
+            if time_to_collision(g.range_obstacle_m, g.range_closing_mps) < lim.ttc_brake_s:
+                return "range_ttc"
+        if g.ahead_gap_m is not None:
+            if g.ahead_gap_m < lim.min_gap_m:
+                return "min_gap"
+            if time_to_collision(g.ahead_gap_m, g.ahead_closing_mps) < lim.ttc_brake_s:
+                return "ttc_brake"
         return None
+
+    def stopping_speed(self, g: GuardInputs) -> float:
+        """The fastest speed that, after `stop_reaction_s` and braking at stop_decel_mps2, stops short of
+        min_gap_m before the nearer of the two gaps (below CREEP_MPS: 0, so a car does not inch forward)."""
+        gaps = [x for x in (g.range_obstacle_m, g.ahead_gap_m) if x is not None]
+        if not gaps:
+            return math.inf
+        lim = self.limits
+        room = max(min(gaps) - lim.min_gap_m, 0.0)
+        a, t = lim.stop_decel_mps2, lim.stop_reaction_s
+        v = a * (math.sqrt(t * t + 2.0 * room / a) - t)
+        return v if v >= CREEP_MPS else 0.0
 
     def apply(self, speed_mps: float, steering_rad: float, g: GuardInputs, dt: float) -> GuardedCommand:
         """The command to send this tick, for the controller's (speed set-point, wheel angle)."""
@@ -86,17 +150,16 @@ class SafetyGuard:
                 steering_rad = self.last_steering_rad
         if stop:
             speed_mps = max(0.0, self.last_speed_mps - lim.stop_decel_mps2 * dt)
-        speed_mps = min(max(speed_mps, 0.0), max_speed, self.last_speed_mps + lim.speed_rate_mps2 * dt)
-        gap = math.inf if g.ahead_gap_m is None else g.ahead_gap_m
-        closing = g.ahead_closing_mps
-        collision = None
-        if gap < lim.min_gap_m:
-            collision = "min_gap"
-        elif time_to_collision(gap, closing) < lim.ttc_brake_s:
-            collision = "ttc_brake"
-        if collision is not None:
+        elif not g.front_ok:  # degraded: slow down to a crawl (at the stop's deceleration), then crawl
+            state = "front_degraded"
+            crawl = max(lim.front_degraded_speed_mps, self.last_speed_mps - lim.stop_decel_mps2 * dt)
+            speed_mps = min(speed_mps, crawl)
+        speed_mps = min(max(speed_mps, 0.0), max_speed, self.last_speed_mps + lim.speed_rate_mps2 * dt,
+                        self.stopping_speed(g))
+        brake = self.collision_brake(g)
+        if brake is not None:
             speed_mps = 0.0
-            state = collision if state == OK else state
+            state = brake if state in (OK, "front_degraded") else state
         step = lim.steer_rate_radps * dt
         steering_rad = min(max(steering_rad, self.last_steering_rad - step), self.last_steering_rad + step)
         steering_rad = min(max(steering_rad, -p.max_steer_rad), p.max_steer_rad)

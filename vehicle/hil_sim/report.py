@@ -201,6 +201,9 @@ def build_report(result: FleetResult) -> dict[str, Any]:
             "rss_mb": _r(stats.rss_peak_mb, 1) if stats else None,
             "exit_code": rec.exit_code,
             "estimator": status_value(st, "estimator"),
+            "safety": status_value(st, "safety"),
+            "device_health": {name: d.get("state") for name, d in (status_value(st, "devices") or {}).items()
+                              if isinstance(d, dict) and "state" in d},
         })
     scored = [b for b in beliefs.values() if b.get("samples")]
     report["belief"] = {
@@ -223,10 +226,10 @@ def build_report(result: FleetResult) -> dict[str, Any]:
         "world_late_ticks": result.late_ticks,
     }
     report["devices"] = result.device_stats
+    report["monitor"] = result.monitor
     return report
 
 
-    report["monitor"] = result.monitor
 def write_report(report: dict[str, Any], path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

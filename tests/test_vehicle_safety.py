@@ -1,0 +1,293 @@
+"""The car keeps itself safe (issue 10): range braking without beliefs, device health, actuator faults, odometry."""
+
+import math
+
+import numpy as np
+import pytest
+import serial
+
+from marlcc.shared.model import TOY_CAR
+from marlcc.vehicle.brain import CarBrain, Sample
+from marlcc.vehicle.config import SafetySection, from_dict
+from marlcc.vehicle.drivers.serial_port import SerialWriter
+from marlcc.vehicle.estimator import BeliefEstimator
+from marlcc.vehicle.health import DeviceRate
+from marlcc.vehicle.peers import FusedNeighbour
+from marlcc.vehicle.safety import GuardInputs, SafetyGuard
+
+LIM = SafetySection()
+MOUNTS = ("front", "front_left", "front_right", "left", "right")
+ALL_OK = {"imu": "ok", **{f"ultrasonic.{m}": "ok" for m in MOUNTS}}
+
+
+def healthy(**kw) -> GuardInputs:
+    base = dict(speed_mps=0.8, estimator_valid=True, imu_age_s=0.01, ranges_age_s=0.05)
+    return GuardInputs(**{**base, **kw})
+
+
+def moving_guard(speed: float = 0.8) -> SafetyGuard:
+    g = SafetyGuard(SafetySection(), TOY_CAR)
+    g.last_speed_mps = speed
+    return g
+
+
+# ---------------------------------------------------------------------------------------------- the guard
+
+
+@pytest.mark.parametrize("fused", [None, 2.0, 4.0])
+def test_a_front_range_below_the_minimum_gap_brakes_whatever_the_fused_gap_says(fused):
+    out = moving_guard().apply(0.8, 0.0, healthy(ahead_gap_m=fused, front_range_m=0.8 * LIM.min_gap_m), 0.05)
+    assert out.state == "range_min_gap" and out.speed_mps == 0.0
+
+
+def test_the_range_brake_needs_no_belief_and_beliefs_only_add_caution():
+    # An obstacle only the range sees (no car believed ahead, or one believed far): brake on its TTC.
+    for fused in (None, 3.0):
+        out = moving_guard().apply(0.8, 0.0, healthy(ahead_gap_m=fused, range_obstacle_m=0.4,
+                                                     range_closing_mps=0.8), 0.05)
+        assert out.state == "range_ttc" and out.speed_mps == 0.0
+    # A belief that says nearer than the range brakes too: caution is added, never removed.
+    out = moving_guard().apply(0.8, 0.0, healthy(ahead_gap_m=0.3, ahead_closing_mps=0.8, range_obstacle_m=3.0), 0.05)
+    assert out.state == "ttc_brake"
+    # Nothing near: no brake; an obstacle at 0.5 m standing still caps the speed at what stops in time.
+    assert moving_guard().apply(0.8, 0.0, healthy(), 0.05).state == "ok"
+    out = moving_guard(0.6).apply(0.8, 0.0, healthy(range_obstacle_m=0.3, range_closing_mps=0.0), 0.05)
+    room = 0.3 - LIM.min_gap_m
+    a, t = LIM.stop_decel_mps2, LIM.stop_reaction_s
+    assert out.state == "ok" and out.speed_mps == pytest.approx(a * (math.sqrt(t * t + 2 * room / a) - t))
+    assert out.speed_mps * t + out.speed_mps**2 / (2 * a) == pytest.approx(room)
+
+
+def test_a_dead_front_beam_crawls_then_stops_the_car():
+    g, dt = moving_guard(0.9), 0.05
+    speeds, states = [], []
+    for k in range(100):
+        out = g.apply(0.9, 0.0, healthy(front_ok=False, front_bad_s=k * dt), dt)
+        speeds.append(out.speed_mps)
+        states.append(out.state)
+    crawl_ticks = round(LIM.front_degraded_s / dt)
+    assert set(states[:crawl_ticks]) == {"front_degraded"} and set(states[crawl_ticks:]) == {"front_fault"}
+    assert max(speeds[10:crawl_ticks]) == pytest.approx(LIM.front_degraded_speed_mps)  # crawling
+    assert speeds[-1] == 0.0 and all(b <= a + 1e-12 for a, b in zip(speeds, speeds[1:], strict=False))
+
+
+@pytest.mark.parametrize("inputs, state", [
+    (healthy(actuator_ok=False), "actuator_fault"),
+    (healthy(estimator_consistent=False), "estimator_inconsistent"),
+    (healthy(imu_ok=False), "imu_fault"),
+    (healthy(lateral_ok=False), "ranges_fault"),
+])
+def test_unhealthy_inputs_bring_a_controlled_stop(inputs, state):
+    g = moving_guard(1.0)
+    speeds = [g.apply(1.0, 0.0, inputs, 0.05) for _ in range(20)]
+    assert {o.state for o in speeds} == {state}
+    assert speeds[0].speed_mps == pytest.approx(1.0 - LIM.stop_decel_mps2 * 0.05) and speeds[-1].speed_mps == 0.0
+
+
+# ---------------------------------------------------------------------------------------------- device health
+
+
+def rate(**kw) -> DeviceRate:
+    return DeviceRate(**{"expected_hz": 10.0, "window_s": 1.0, "min_fraction": 0.5, "max_factor": 2.0,
+                         "max_bytes_per_s": 1.2 * 960, "max_error_fraction": 0.3, **kw})
+
+
+def feed(r: DeviceRate, t0: float, t1: float, hz: float, bytes_per_frame: int = 4, errors_per_frame: float = 0.0,
+         state: dict | None = None) -> str:
+    """Ticks at 20 Hz from t0 to t1, frames at `hz`; returns the final state."""
+    state = state if state is not None else {"next": t0, "bytes": 0, "errors": 0.0}
+    t = t0
+    while t < t1 - 1e-9:
+        t += 0.05
+        frames = []
+        while hz > 0 and state["next"] <= t:
+            frames.append(state["next"])
+            state["next"] += 1.0 / hz
+            state["bytes"] += bytes_per_frame
+            state["errors"] += errors_per_frame
+        r.update(t, frames, state["bytes"], int(state["errors"]))
+    return r.state
+
+
+def test_device_health_judges_rates_bytes_and_errors():
+    assert feed(rate(), 0.0, 3.0, 10.0) == "ok"
+    assert feed(rate(), 0.0, 3.0, 2.0) == "low_rate"  # a 2 Hz sensor is not alive
+    assert feed(rate(), 0.0, 3.0, 40.0) == "high_rate"  # 4x its physical rate: implausible
+    assert feed(rate(), 0.0, 3.0, 10.0, bytes_per_frame=200) == "byte_rate"  # more than 9600 baud carries
+    assert feed(rate(), 0.0, 3.0, 10.0, errors_per_frame=1.0) == "errors"
+
+
+def test_staleness_needs_a_sustained_rate_not_one_sample():
+    r, st = rate(), {"next": 0.0, "bytes": 0, "errors": 0.0}
+    assert feed(r, 0.0, 2.0, 10.0, state=st) == "ok"
+    st["next"] = 10.0
+    assert feed(r, 2.0, 4.0, 0.0, state=st) == "low_rate"  # silent
+    r.update(4.05, [4.04], 0, 0)  # one sample arrives
+    assert r.state == "low_rate"
+    st["next"] = 4.1
+    feed(r, 4.05, 4.5, 10.0, state=st)
+    assert r.state != "ok"  # half a window back at rate: not yet
+    feed(r, 4.5, 6.5, 10.0, state=st)
+    assert r.state == "ok"
+    r.refuse(6.5, "stuck")
+    assert r.state == "stuck" and not r.ok
+
+
+# ---------------------------------------------------------------------------------------------- the brain
+
+
+def brain(**safety) -> CarBrain:
+    devices = {"imu": "/dev/null", "motor": "/dev/null", "ultrasonic": {m: f"/dev/us_{m}" for m in MOUNTS}}
+    return CarBrain(from_dict({"car": {"start_s_m": 0.2}, "devices": devices, "safety": safety}))
+
+
+def test_a_near_front_range_brakes_the_car_even_when_the_believed_car_ahead_is_far():
+    b = brain()
+    b.estimator.reset(np.array([0.2, 0.0, 0.0, 0.8, 0.0]), np.diag([1e-4, 1e-4, 1e-4, 1e-4, 1e-4]))
+    ahead_far = FusedNeighbour(9, np.array([2.2, 0.0, 0.0, 0.8, 0.0]), np.eye(5) * 1e-4, 0.05, 0.0, 0.8)
+    for front, state in ((0.08, "range_min_gap"), (0.35, "range_ttc")):
+        sample = Sample(imu_accel_xy=[0.0, 0.0], imu_gyro_z=0.0, ranges_new={"front": front},
+                        ranges_fresh={"front": front}, front_closing_mps=0.8, imu_age_s=0.01, ranges_age_s=0.05,
+                        device_health=dict(ALL_OK))
+        b.guard_state.last_speed_mps = 0.8
+        from marlcc.shared.belief import Belief
+
+        peers = [Belief(car_id=9, seq=1, stamp_s=100.0, mean=ahead_far.mean, cov=ahead_far.cov)]
+        b.fuse(peers, 100.0, sample)
+        assert b.ahead.present and b.ahead.gap_m > 1.0  # the fused gap drops the range (it disagrees)
+        decision = b.linearize(None, np.array([0.3, 0.0]), "cacc")
+        cmd = b.guard(decision, sample, 0.05)
+        assert cmd.state == state and cmd.speed_mps == 0.0
+
+
+def test_the_front_beam_is_implausible_when_it_sees_through_the_walls():
+    b = brain()
+    b.estimator.reset(np.array([4.0, 0.0, 0.0, 0.5, 0.4]), np.diag([1e-4, 1e-4, 1e-4, 1e-4, 1e-4]))  # in a loop
+    wall_min, wall_max = b.wall_range_spread()["front"]
+    assert wall_max < 2.0, "the front beam sees the loop's outer wall"
+    for k in range(12):
+        far = wall_max + 0.6
+        sample = Sample(ranges_new={"front": far}, ranges_fresh={"front": far}, device_health=dict(ALL_OK))
+        b.monitor.time_s = 0.1 * k
+        b._range_obstacle(sample)
+    assert b.monitor.front_implausible() and not b.guard_inputs(sample).front_ok
+
+
+def test_a_failed_motor_write_is_an_actuator_fault_and_the_belief_stops_trusting_the_command():
+    b = brain()
+    sample_ok = Sample(imu_accel_xy=[0.0, 0.0], imu_gyro_z=0.0, imu_age_s=0.01, ranges_age_s=0.05,
+                       device_health=dict(ALL_OK))
+    b.estimator.reset(np.array([0.2, 0.0, 0.0, 0.8, 0.0]), np.diag([1e-4, 1e-4, 1e-4, 1e-4, 1e-4]))
+    b.applied = np.array([0.8, 0.0])
+    b.estimate(0.05, sample_ok)
+    decision = b.linearize(None, np.zeros(2), "cacc")
+    b.guard_state.last_speed_mps = 0.8
+    assert b.guard(decision, sample_ok, 0.05).state == "ok"
+    std_before = b.estimator.std()[3]
+    failed = Sample(**{**sample_ok.__dict__, "actuator_ok": False})
+    for _ in range(int(LIM.actuator_timeout_s / 0.05) + 2):
+        b.estimate(0.05, failed)
+        cmd = b.guard(b.linearize(None, np.zeros(2), "cacc"), failed, 0.05)
+        assert cmd.state == "actuator_fault"
+    assert b.estimator.std()[3] > 1.3 * std_before  # the speed is less certain, though the IMU still informs it
+    blind = Sample(**{**failed.__dict__, "imu_accel_xy": None, "imu_gyro_z": None})
+    var = b.estimator.cov[3, 3]
+    b.estimate(0.05, blind)
+    assert b.estimator.cov[3, 3] >= var + LIM.actuator_speed_std_mps**2 * 0.05  # inflated every tick
+    assert np.array_equal(b.applied, np.zeros(2))  # past the Maestro's timeout its outputs are neutral
+
+
+def test_a_stopped_car_keeps_its_belief_still_with_zero_speed_odometry():
+    def stopped_drift(**safety) -> float:
+        b = brain(**safety)
+        b.estimator.reset(np.array([5.0, 0.0, 0.0, 0.05, 0.0]), np.diag([1e-4, 1e-4, 1e-3, 0.05, 0.05]))
+        b.applied = np.zeros(2)
+        quiet = Sample(imu_accel_xy=[0.01, -0.01], imu_gyro_z=0.002, imu_age_s=0.01, ranges_age_s=0.05,
+                       device_health=dict(ALL_OK))
+        for _ in range(400):  # 20 s standing
+            b.estimate(0.05, quiet)
+            b.applied = np.zeros(2)
+        return abs(b.estimator.mean[0] - 5.0), b.estimator.std()[3], b.estimator.counters.zero_speed_updates
+
+    drift, speed_std, updates = stopped_drift()
+    assert updates > 350 and speed_std < 0.02 and drift < 0.05
+
+
+def test_the_imu_rejected_tick_after_tick_makes_the_estimator_inconsistent():
+    b = brain()
+    b.estimator.reset(np.array([4.0, 0.0, 0.0, 0.8, 0.66]), np.diag([1e-4, 1e-4, 1e-4, 1e-4, 1e-4]))  # in a loop
+    b.applied = np.array([0.8, 1 / 1.2])
+    still = Sample(imu_accel_xy=[0.0, 0.0], imu_gyro_z=0.0, imu_age_s=0.01, ranges_age_s=0.05,
+                   device_health=dict(ALL_OK))  # an IMU that says the car does not turn: stuck, or a dead motor
+    for _ in range(LIM.imu_reject_ticks):
+        b.estimate(0.05, still)
+    inputs = b.guard_inputs(still)
+    assert not inputs.estimator_consistent and b.monitor.inconsistent_events == 1
+    assert SafetyGuard(LIM, TOY_CAR).reason_to_stop(inputs) == "estimator_inconsistent"
+
+
+# ---------------------------------------------------------------------------------------------- the motor port
+
+
+class SlowSerial:
+    """A pyserial stand-in whose first write times out."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+        self.data = b""
+
+    def write(self, data: bytes) -> int:
+        self.calls += 1
+        if self.calls == 1:
+            raise serial.SerialTimeoutException("Write timeout")
+        self.data += data
+        return len(data)
+
+    def close(self) -> None:
+        pass
+
+
+def test_the_motor_port_survives_one_slow_write_without_closing():
+    w = SerialWriter("/dev/maestro", 115200)
+    w._serial = SlowSerial()
+    assert not w.write(b"\x84\x00\x00\x00", 0.0)  # timed out: reported, counted
+    assert w.connected and w.late_writes == 1 and w.reconnects == 0
+    assert w.write(b"\x84\x01\x00\x00", 0.05)  # the next one goes out on the same port
+    assert w._serial.data == b"\x84\x01\x00\x00"
+    gone = SerialWriter("/dev/maestro", 115200, max_failures=3)
+    gone._serial = type("Dead", (), {"write": lambda self, d: (_ for _ in ()).throw(OSError(5, "EIO")),
+                                     "close": lambda self: None})()
+    assert not gone.write(b"\x84", 0.0) and not gone.connected and gone.reconnects == 1  # a vanished port closes
+
+
+def test_estimator_inflate_and_zero_speed_update():
+    from marlcc.shared.track import testbed
+
+    est = BeliefEstimator(TOY_CAR, testbed(), np.array([1.0, 0.0, 0.0, 0.4, 0.1]), np.eye(5) * 0.01)
+    est.inflate_speed(0.25)
+    assert est.cov[3, 3] == pytest.approx(0.26)
+    est.update_zero_speed()
+    assert abs(est.mean[3]) < 0.01 and abs(est.mean[4]) < 0.01 and est.std()[3] < 0.011
+
+
+@pytest.mark.timeout(60)
+def test_an_unplugged_maestro_changes_the_guard_state_in_the_runtime(tmp_path):
+    from marlcc.vehicle.loopback import LoopbackWorld
+    from marlcc.vehicle.runtime import Runtime
+
+    world = LoopbackWorld([0.5], seed=3).start()
+    car = world.cars[0]
+    cfg = world.config(car, zenoh={"listen": ["tcp/127.0.0.1:27531"]}, record={"enabled": False})
+    rt = Runtime(cfg).open()
+    try:
+        states = [rt.tick(rt.rate.wait()).state for _ in range(60)]
+        assert states[-1] == "ok" and rt.devices.actuator_ok
+        car.motor.close()  # the Maestro's USB cable comes out
+        states = [rt.tick(rt.rate.wait()).state for _ in range(5)]
+        assert states[-1] == "actuator_fault" and not rt.devices.actuator_ok
+        status = rt.status(rt.rate.wait())
+        assert status["guard"]["state"] == "actuator_fault" and status["devices"]["motor"]["actuator_ok"] is False
+        assert status["devices"]["motor"]["write_errors"] > 0
+    finally:
+        rt.close()
+        world.close()

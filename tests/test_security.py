@@ -437,3 +437,20 @@ def test_tls_config_is_all_or_nothing_and_turns_into_the_transport(tmp_path):
                                ({**tls, "listen": ["tcp/127.0.0.1:7447"]}, "zenoh.listen[0]")]:
         with pytest.raises(ConfigError, match=key.replace("[", r"\[")):
             from_dict({"devices": devices, "zenoh": zenoh_section})
+
+
+def test_the_hil_fleet_provisions_keys_and_with_tls_certificates_for_every_car(tmp_path):
+    """`marlcc-hil world` (spawn off) writes configs the runtime accepts: signed, and with --tls on tls/ endpoints
+    with a certificate per car and access control. (A --tls fleet run drives as a plain one: README.)"""
+    from marlcc.vehicle.config import load_config
+    from marlcc.vehicle.hil_sim.fleet import Fleet, FleetOptions
+
+    with Fleet(FleetOptions(cars=2, spawn=False, tls=True, record=False, run_dir=tmp_path)) as fleet:
+        fleet.start()
+        for car in range(2):
+            cfg = load_config(tmp_path / f"car{car}.toml")
+            sec = keys.load_security(cfg)
+            assert sec.signer is not None and sorted(sec.roster.keys) == [0, 1]
+            endpoints = cfg.zenoh.listen + cfg.zenoh.connect
+            assert cfg.zenoh.access_control and all(ep.startswith("tls/") for ep in endpoints)
+            assert cfg.zenoh.tls_certificate.endswith(f"car{car}.pem")

@@ -34,6 +34,8 @@ def _add_run_arguments(p: argparse.ArgumentParser, spawn: bool) -> None:
     p.add_argument("--plot", type=Path, help="write the PNG plot here (trajectories, gaps)")
     p.add_argument("--no-live", action="store_true", help="no live view (a summary line every 10 s instead)")
     p.add_argument("--no-record", action="store_true", help="runtimes write no MCAP logs")
+    p.add_argument("--tls", action="store_true",
+                   help="Zenoh over mutual TLS with access control (a CA and certificates made for the run)")
     p.add_argument("--startup-timeout", type=float, default=40.0 if spawn else 600.0,
                    help="seconds for every car to come up")
 
@@ -66,7 +68,7 @@ def options_from_args(args: argparse.Namespace) -> FleetOptions:
         cars=args.cars, duration_s=args.duration, controller=controller, policy_path=args.policy,
         faults=tuple(fault_list), seed=args.seed, world_rate_hz=args.world_rate, run_dir=args.run_dir,
         target_speed_mps=args.target_speed, startup_timeout_s=args.startup_timeout,
-        record=not args.no_record, spawn=args.command == "fleet",
+        record=not args.no_record, spawn=args.command == "fleet", tls=args.tls,
     )
 
 

@@ -51,8 +51,17 @@ from marlcc.vehicle.hil_sim.devices import (
     UltrasonicEmulator,
 )
 from marlcc.vehicle.hil_sim.world import World, WorldConfig
-from marlcc.vehicle.keys import Roster, provision_fleet
-from marlcc.vehicle.peers import MAX_MESSAGE_BYTES, ErrorLog, PeerTable, zenoh_config
+from marlcc.vehicle.keys import Roster, provision_fleet, write_tls_certificates
+from marlcc.vehicle.peers import (
+    MAX_MESSAGE_BYTES,
+    MONITOR_COMMON_NAME,
+    ErrorLog,
+    PeerTable,
+    TransportSecurity,
+    access_control_rules,
+    common_name,
+    zenoh_config,
+)
 
 DEFAULT_POLICY = "models/testbed.onnx"
 EXIT_OK, EXIT_COLLISION, EXIT_NOT_ANSWERING, EXIT_STARTUP, EXIT_INTERRUPTED = 0, 3, 4, 5, 130
@@ -95,6 +104,8 @@ class FleetOptions:
     fleet_name: str = ""
     """Zenoh fleet name; empty picks a unique one (so runs never hear each other)."""
     spawn: bool = True
+    tls: bool = False
+    """Zenoh over mutual TLS with access control (a CA and certificates made under run_dir/keys/tls/)."""
     """Start the runtimes here; False (`marlcc-hil world`) waits for runtimes started by hand with the configs."""
 
     def __post_init__(self) -> None:
@@ -126,8 +137,8 @@ def free_ports(count: int) -> list[int]:
             s.close()
 
 
-def endpoint(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
+def endpoint(port: int, tls: bool = False) -> str:
+    return f"{'tls' if tls else 'tcp'}/127.0.0.1:{port}"
 
 
 def car_config_dict(car: int, options: FleetOptions, start_s_m: float, ports: list[int], device_paths: dict,
@@ -138,8 +149,8 @@ def car_config_dict(car: int, options: FleetOptions, start_s_m: float, ports: li
         "car": {"id": car, "fleet": fleet_name, "track": track_name, "params": "toy", "start_s_m": float(start_s_m)},
         "devices": device_paths,
         "zenoh": {
-            "listen": [endpoint(ports[car])],
-            "connect": [endpoint(p) for i, p in enumerate(ports[: options.cars]) if i != car],
+            "listen": [endpoint(ports[car], options.tls)],
+            "connect": [endpoint(p, options.tls) for i, p in enumerate(ports[: options.cars]) if i != car],
             "multicast": False,
         },
         "peers": peers,
@@ -218,7 +229,8 @@ class Monitor:
     `table` verifies the beliefs as a car does (signature, roster, freshness, replay)."""
 
     def __init__(self, fleet_name: str, listen_port: int, car_ports: list[int], roster: Roster,
-                 stale_after_s: float = car_config.PeersSection.stale_after_s) -> None:
+                 stale_after_s: float = car_config.PeersSection.stale_after_s,
+                 transport: TransportSecurity | None = None) -> None:
         import zenoh  # the launcher's only Zenoh use; imported here so the world runs without it
 
         self.fleet = fleet_name
@@ -226,7 +238,9 @@ class Monitor:
         self.errors: ErrorLog = self.table.errors
         self.status: deque[tuple[float, str, bytes]] = deque(maxlen=4096)
         self.beliefs: deque[tuple[float, str, bytes]] = deque(maxlen=65536)
-        self._session = zenoh.open(zenoh_config([endpoint(listen_port)], [endpoint(p) for p in car_ports], False))
+        tls = transport is not None
+        self._session = zenoh.open(zenoh_config([endpoint(listen_port, tls)], [endpoint(p, tls) for p in car_ports],
+                                                False, transport))
         self._subs = [
             self._session.declare_subscriber(topics.STATUS.subscription(fleet_name), self._on(self.status)),
             self._session.declare_subscriber(topics.BELIEF.subscription(fleet_name), self._on(self.beliefs)),
@@ -370,6 +384,10 @@ class Fleet:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         ports = free_ports(opts.cars + 1)
         key_files, roster_file = provision_fleet(self.run_dir / "keys", self.fleet_name, list(range(opts.cars)))
+        certs: dict[str, tuple[Path, Path]] = {}
+        if opts.tls:
+            ca, certs = write_tls_certificates(self.run_dir / "keys" / "tls",
+                                               [*map(common_name, range(opts.cars)), MONITOR_COMMON_NAME])
         device_paths = self._build_devices()
         s0 = self.world.grid_s  # the starting grid, not the world's truth (each car sits a little off its mark)
         for car in range(opts.cars):
@@ -377,6 +395,10 @@ class Fleet:
                                    self.track.name)
             data["devices"]["motor"] = "/dev/null"  # placeholder for the schema check; replaced below
             data["security"] = {"key_file": str(key_files[car].resolve()), "roster": str(roster_file.resolve())}
+            if opts.tls:
+                cert, key = certs[common_name(car)]
+                data["zenoh"].update(tls_root_ca=str(ca.resolve()), tls_certificate=str(cert.resolve()),
+                                     tls_private_key=str(key.resolve()), access_control=True)
             cfg = car_config.from_dict(data)
             motor = MotorEmulator(self.world, car, motor_calibration(cfg), self._injector(car, "motor", 2),
                                   timeout_s=opts.motor_timeout_s)
@@ -395,7 +417,14 @@ class Fleet:
             self.procs.append(proc)
             self.proc_stats.append(ProcStats(proc.pid))
         self.monitor = Monitor(self.fleet_name, ports[opts.cars], ports[: opts.cars],
-                               Roster.load(roster_file, self.fleet_name))
+                               Roster.load(roster_file, self.fleet_name), transport=self._monitor_transport(certs))
+
+    def _monitor_transport(self, certs: dict[str, tuple[Path, Path]]) -> TransportSecurity | None:
+        if not self.options.tls:
+            return None
+        cert, key = certs[MONITOR_COMMON_NAME]
+        return TransportSecurity(str(cert.parent / "ca.pem"), str(cert), str(key),
+                                 access_control_rules(self.fleet_name, list(range(self.options.cars))))
 
     # ------------------------------------------------------------------------------------------ running
 

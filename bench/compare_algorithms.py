@@ -1,14 +1,18 @@
 """MARL-CC vs MAPPO vs IPPO vs the CACC baseline, several seeds at equal environment frames.
 
-    .venv/bin/python bench/compare_algorithms.py --budget 200000 --seeds 1 2 3 --runs-root runs/compare \
-        --json runs/compare/table.json --png runs/compare/curves.png
+    .venv/bin/python bench/compare_algorithms.py --budget 600000 --seeds 1 2 3 --runs-root runs/compare \
+        --json out/compare/table.json --png out/compare/curves.png
 
-Each (scenario, algorithm, seed) is trained with `marlcc-train train` into `<runs-root>/<name>/`
-(a finished run is reused, an unfinished one resumed), then its deterministic actor is evaluated on
-`--eval-episodes` episodes with evaluation seeds distinct from training. CACC is evaluated only.
-Columns: final evaluation return, episodes to 95 % of the run's improvement (first iteration whose
-training return reaches initial + 0.95 (best - initial)), collisions per episode, spacing-error RMS;
-mean +- std over seeds. The defaults are a smoke run (< 3 min); the figures need a real budget.
+Each (scenario, algorithm, seed) is trained with `marlcc-train train` (its defaults, the scenario as it
+ships unless `--env` says otherwise) into `<runs-root>/<name>/` (a finished run is reused, an unfinished
+one resumed), with a deterministic evaluation every `--eval-every` iterations on validation episodes
+(seed 500); the final actor is then evaluated on `--eval-episodes` episodes at seed 10000 + seed,
+distinct from training and validation. CACC is evaluated only, on the same episodes.
+Columns: final evaluation return, frames and training episodes to 95 % of the run's improvement (the
+first validation point reaching initial + 0.95 (best - initial)), collisions per episode, spacing-error
+RMS; mean +- std over seeds. The PNG shows the validation return against frames (mean and 95 % band
+over seeds) with CACC's validation return as a dashed line. The defaults are a smoke run (< 3 min);
+the figures need a real budget.
 """
 
 from __future__ import annotations
@@ -26,19 +30,22 @@ from marlcc.trainer import cli, evaluate, plots
 from marlcc.trainer.algos import ppo
 
 
-def episodes_to_95(csv_path: pathlib.Path, smooth: int = 3) -> float | None:
-    """Training episodes finished when the smoothed return first reaches initial + 0.95 (best - initial)."""
-    rows = [r for r in csv.DictReader(csv_path.open()) if r["episode_return"] not in ("", "nan")]
-    if len(rows) < smooth + 1:
-        return None
-    episodes = np.cumsum([int(r["episodes"]) for r in rows])
-    ret = np.convolve([float(r["episode_return"]) for r in rows], np.ones(smooth) / smooth, mode="valid")
-    target = ret[0] + 0.95 * (ret.max() - ret[0])
-    return float(episodes[smooth - 1 + int(np.argmax(ret >= target))])
+def to_95(csv_path: pathlib.Path, metric: str = "eval_return") -> dict[str, float | None]:
+    """Frames and training episodes when `metric` first reaches initial + 0.95 (best - initial)."""
+    rows = list(csv.DictReader(csv_path.open()))
+    episodes = np.cumsum([int(r["episodes"] or 0) for r in rows])
+    points = [(i, float(r[metric])) for i, r in enumerate(rows) if r.get(metric) not in (None, "", "nan")]
+    if len(points) < 2:
+        return {"frames": None, "episodes": None}
+    values = np.array([v for _, v in points])
+    target = values[0] + 0.95 * (values.max() - values[0])
+    row = points[int(np.argmax(values >= target))][0]
+    return {"frames": float(rows[row]["global_step"]), "episodes": float(episodes[row])}
 
 
-DEFAULT_ENV = ("testbed:human_fraction=0.0", "testbed:horizon_s=20", "ring:num_agents=10", "ring:horizon_s=20")
-"""testbed as the HIL fleet drives it (five policy cars), ring at N = 10; 20 s episodes for more curve points."""
+DEFAULT_ENV: tuple[str, ...] = ()
+"""The scenarios as they ship (testbed with 30 % IDM humans, ring with N = 22)."""
+VALIDATION_SEED = 500
 
 
 def scenario_kwargs(items: list[str], scenario: str) -> dict[str, object]:
@@ -64,14 +71,16 @@ def train_run(scenario: str, algorithm: str, seed: int, a: argparse.Namespace) -
         return run_dir
     argv = ["train", "--scenario", scenario, "--algorithm", algorithm, "--seed", str(seed), "--budget",
             str(a.budget), "--num-envs", str(a.envs), "--num-steps", str(a.steps), "--run-dir", str(run_dir),
-            "--torch-threads", str(a.threads), "--no-tensorboard", "--quiet"]
+            "--torch-threads", str(a.threads), "--no-tensorboard", "--quiet", "--eval-every", str(a.eval_every),
+            "--eval-episodes", str(a.val_episodes), "--eval-seed", str(VALIDATION_SEED)]
     argv += [x for k, v in kwargs.items() for x in ("--env", f"{k}={json.dumps(v)}")]
     cli.main(argv + (["--resume"] if ckpt.exists() else []))
     return run_dir
 
 
-def evaluate_env(scenario: str, a: argparse.Namespace, seed: int):
-    args = ppo.Args(scenario=scenario, num_envs=a.eval_envs, num_steps=1, total_env_steps=a.eval_envs, seed=seed,
+def evaluate_env(scenario: str, a: argparse.Namespace, seed: int, num_envs: int | None = None):
+    envs = num_envs or a.eval_envs
+    args = ppo.Args(scenario=scenario, num_envs=envs, num_steps=1, total_env_steps=envs, seed=seed,
                     env_kwargs=scenario_kwargs(a.env, scenario))
     return ppo.make_env(args)
 
@@ -89,10 +98,12 @@ def main() -> None:
     p.add_argument("--algorithms", nargs="+", default=["marlcc", "mappo", "ippo"])
     p.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     p.add_argument("--budget", type=int, default=4096, help="environment frames per run")
-    p.add_argument("--envs", type=int, default=32)
+    p.add_argument("--envs", type=int, default=64)
     p.add_argument("--steps", type=int, default=64)
     p.add_argument("--eval-episodes", type=int, default=4)
     p.add_argument("--eval-envs", type=int, default=4)
+    p.add_argument("--eval-every", type=int, default=10, help="iterations between validation evaluations")
+    p.add_argument("--val-episodes", type=int, default=8, help="episodes of each validation evaluation")
     p.add_argument("--env", nargs="+", default=list(DEFAULT_ENV), metavar="SCENARIO:KEY=JSON",
                    help=f"scenario keywords (default: {' '.join(DEFAULT_ENV)})")
     p.add_argument("--threads", type=int, default=1, help="torch threads per training run")
@@ -101,25 +112,31 @@ def main() -> None:
     p.add_argument("--png", type=pathlib.Path)
     a = p.parse_args()
     rows, csvs = [], []
-    keys = ("return", "episodes_to_95", "collisions_per_episode", "spacing_error_rms_m")
+    keys = ("return", "frames_to_95", "episodes_to_95", "collisions_per_episode", "spacing_error_rms_m")
+    references: dict[str, dict[str, float]] = {}
     for scenario in a.scenarios:
         for method in [*a.algorithms, "cacc"]:
             per_seed = []
             for seed in a.seeds:
                 env = evaluate_env(scenario, a, 10_000 + seed)
                 if method == "cacc":
-                    policy, to_95 = evaluate.controller_policy(env, "cacc"), None
+                    policy, reached = evaluate.controller_policy(env, "cacc"), {"frames": None, "episodes": None}
                 else:
                     run_dir = train_run(scenario, method, seed, a)
                     csvs.append(run_dir / "progress.csv")
                     ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
                     policy = evaluate.actor_policy(ppo.actor_from_checkpoint(ckpt), env.action_scale)
-                    to_95 = episodes_to_95(run_dir / "progress.csv")
+                    reached = to_95(run_dir / "progress.csv")
                 agg = evaluate.aggregate(evaluate.run_episodes(env, policy, a.eval_episodes, 10_000 + seed))
                 per_seed.append({"seed": seed, "return": agg["return"]["mean"],
                                  "collisions_per_episode": agg["collisions"]["mean"],
                                  "spacing_error_rms_m": (agg.get("spacing_error_rms_m") or {}).get("mean"),
-                                 "episodes_to_95": to_95})
+                                 "frames_to_95": reached["frames"], "episodes_to_95": reached["episodes"]})
+            if method == "cacc":  # CACC on the validation episodes the curves are measured on
+                val = evaluate_env(scenario, a, VALIDATION_SEED, a.val_episodes)
+                val_eps = evaluate.run_episodes(val, evaluate.controller_policy(val, "cacc"), a.val_episodes,
+                                                VALIDATION_SEED)
+                references[scenario] = {"CACC": evaluate.aggregate(val_eps)["return"]["mean"]}
             rows.append({"scenario": scenario, "method": method, "seeds": per_seed,
                          **{k: summary([s[k] for s in per_seed]) for k in keys}})
 
@@ -128,17 +145,21 @@ def main() -> None:
 
     print(f"\n{a.budget:,} frames per run, seeds {a.seeds}, {a.eval_episodes} evaluation episodes per seed, "
           f"env {' '.join(a.env)}")
-    print(f"{'scenario':<9}{'method':<8}{'return':>22}{'episodes to 95%':>22}{'collisions/ep':>18}"
-          f"{'spacing RMS m':>18}")
+    print(f"{'scenario':<9}{'method':<8}{'return':>22}{'frames to 95%':>24}{'episodes to 95%':>20}"
+          f"{'collisions/ep':>18}{'spacing RMS m':>18}")
     for r in rows:
-        print(f"{r['scenario']:<9}{r['method']:<8}{fmt(r['return']):>22}{fmt(r['episodes_to_95'], 0):>22}"
-              f"{fmt(r['collisions_per_episode']):>18}{fmt(r['spacing_error_rms_m'], 3):>18}")
+        print(f"{r['scenario']:<9}{r['method']:<8}{fmt(r['return']):>22}{fmt(r['frames_to_95'], 0):>24}"
+              f"{fmt(r['episodes_to_95'], 0):>20}{fmt(r['collisions_per_episode']):>18}"
+              f"{fmt(r['spacing_error_rms_m'], 3):>18}")
     if a.png:
-        plots.plot_curves(csvs, a.png, title=f"{a.budget:,} frames, {len(a.seeds)} seeds")
+        plots.plot_curves(csvs, a.png, metric="eval_return", references=references,
+                          title=f"validation return, {a.budget:,} frames, {len(a.seeds)} seeds")
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps({"budget": a.budget, "seeds": a.seeds, "env": a.env, "envs": a.envs,
-                                      "steps": a.steps, "eval_episodes": a.eval_episodes, "rows": rows}, indent=2))
+                                      "steps": a.steps, "eval_episodes": a.eval_episodes,
+                                      "validation": {"seed": VALIDATION_SEED, "episodes": a.val_episodes,
+                                                     "cacc": references}, "rows": rows}, indent=2))
 
 
 if __name__ == "__main__":

@@ -16,7 +16,8 @@ class LinePlatoon:
 
     Car 0 follows a virtual leader. Action 0 is the acceleration; action 1 a lateral acceleration
     that should keep the lateral offset at zero. Local reward -(gap error^2 + speed error^2 +
-    offset^2) - the private cost 0.01 |a|^2; the team reward is their sum. Episodes end on the time limit (truncated, with the last observation).
+    offset^2) - the private cost 0.01 |a|^2; the team reward is their sum. Episodes end on the time
+    limit (truncated, with the last observation).
     """
 
     dt = 0.1
@@ -360,9 +361,15 @@ def test_cli_train_resume_export_evaluate(tmp_path, capsys):
         cli.main([*base, "--budget", "64"])
     with pytest.raises(SystemExit, match="different settings.*'seed'"):
         cli.main([*base, "--budget", "128", "--resume", "--seed", "6"])
-    assert cli.main([*base, "--budget", "128", "--resume"]) == 0
+    assert cli.main([*base, "--budget", "128", "--resume", "--eval-every", "1", "--eval-episodes", "2"]) == 0
     rows = list(csv.DictReader((run / "progress.csv").open()))
     assert [int(r["iteration"]) for r in rows] == [1, 2] and int(rows[-1]["global_step"]) == 128
+    assert rows[0]["eval_return"] == "" and float(rows[1]["eval_return"]) != 0.0  # evaluated after resuming
+    png = tmp_path / "curves.png"
+    assert cli.main(["plot", str(run / "progress.csv"), "--metric", "eval_return", "--out", str(png),
+                     "--reference", "testbed:CACC=1.5"]) == 0 and png.stat().st_size > 0
+    with pytest.raises(SystemExit, match="SCENARIO:LABEL=VALUE"):
+        cli.main(["plot", str(run / "progress.csv"), "--out", str(png), "--reference", "CACC"])
     assert any((run / "tb").iterdir())
     onnx_path = tmp_path / "policy.onnx"
     assert cli.main(["export", "--checkpoint", str(run / "checkpoint.pt"), "--out", str(onnx_path),

@@ -70,7 +70,8 @@ def _add_args_options(parser: argparse.ArgumentParser) -> None:
         elif isinstance(default, tuple):  # e.g. --log-std-bounds -5 0, --q-hidden 256 256
             parser.add_argument(flag, dest=f.name, type=type(default[0]), nargs="+", default=default, help=help_)
         elif default is None:  # optional fields: their annotation names the type
-            kind = {"target_kl": float, "num_agents": int, "pretrain_controller": str}[f.name]
+            kind = {"target_kl": float, "num_agents": int, "pretrain_controller": str,
+                    "init_log_std_lateral": float}[f.name]
             parser.add_argument(flag, dest=f.name, type=kind, default=None, help=help_)
         else:
             kind = type(default)
@@ -114,6 +115,12 @@ def build_parser() -> argparse.ArgumentParser:
                        help="stop (with a checkpoint) after this wall time; --resume continues")
     train.add_argument("--keep-checkpoints", action="store_true",
                        help="also keep every checkpoint as checkpoint_it<N>.pt (to evaluate earlier policies)")
+    train.add_argument("--eval-every", type=int, default=0, metavar="ITERATIONS",
+                       help="evaluate the deterministic policy every this many iterations (0: never) on "
+                            "--eval-episodes episodes at --eval-seed: eval_return, eval_collision_free in the CSV")
+    train.add_argument("--eval-episodes", type=int, default=8, help="episodes of each periodic evaluation")
+    train.add_argument("--eval-seed", type=int, default=500,
+                       help="seed of the periodic evaluation (a validation seed: keep it apart from the final one)")
     train.add_argument("--no-tensorboard", action="store_true", help="CSV log only")
     train.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -138,6 +145,8 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--metric", default="episode_return", help="column to plot")
     pl.add_argument("--out", type=pathlib.Path, default=pathlib.Path("curves.png"))
     pl.add_argument("--title", default=None)
+    pl.add_argument("--reference", action="append", default=[], metavar="SCENARIO:LABEL=VALUE",
+                    help="a dashed reference line, e.g. --reference testbed:CACC=161.2 (repeatable)")
 
     ex = sub.add_parser("export", help=COMMANDS["export"])
     ex.add_argument("--checkpoint", type=pathlib.Path, required=True)
@@ -149,9 +158,10 @@ def build_parser() -> argparse.ArgumentParser:
 # -- train ------------------------------------------------------------------------------------------
 CSV_FIELDS = ("iteration", "global_step", "wall_s", "episode_return", "episodes", "episode_collisions",
               "mean_step_reward", "policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac",
-              "explained_variance", "explained_variance_private", "value_clipfrac", "value_clipfrac_first", "policy_std", "early_stop",
-              "credit_explained_variance", "credit_abs_mean", "q_loss", "episode_length", "frames_per_s", "rollout_s",
-              "update_s", "credit_s", "learning_rate", "bc_loss")
+              "explained_variance", "explained_variance_private", "value_clipfrac", "value_clipfrac_first",
+              "policy_std", "early_stop", "credit_explained_variance", "credit_abs_mean", "q_loss", "episode_length",
+              "frames_per_s", "rollout_s", "update_s", "credit_s", "learning_rate", "bc_loss", "eval_return",
+              "eval_collision_free")
 
 
 RESUMABLE_CHANGES = ("total_env_steps", "torch_threads")
@@ -227,6 +237,18 @@ def cmd_train(ns: argparse.Namespace, out: TextIO = sys.stderr) -> int:
             log.writeheader()
             log.writerows(kept)
     start = time.monotonic()
+    eval_env = None
+    if ns.eval_every > 0:
+        from marlcc.trainer import evaluate
+
+        eval_args = dataclasses.replace(args, num_envs=ns.eval_episodes, seed=ns.eval_seed)
+        eval_env = ppo.make_env(eval_args)
+
+    def periodic_evaluation() -> dict[str, float]:
+        policy = evaluate.actor_policy(learner.agent.actor, eval_env.action_scale)
+        episodes = evaluate.run_episodes(eval_env, policy, ns.eval_episodes, ns.eval_seed)
+        agg = evaluate.aggregate(episodes)
+        return {"eval_return": agg["return"]["mean"], "eval_collision_free": agg["collision_free_episodes"]}
 
     def save() -> None:
         state = learner.state_dict()
@@ -248,6 +270,8 @@ def cmd_train(ns: argparse.Namespace, out: TextIO = sys.stderr) -> int:
                 print(f"\ninterrupted at iteration {learner.iteration}; checkpoint written, --resume continues",
                       file=out)
                 break
+            if eval_env is not None and learner.iteration % ns.eval_every == 0:
+                stats.update(periodic_evaluation())
             wall = wall_offset + time.monotonic() - start
             log.writerow(_csv_row(stats, wall))
             fh.flush()
@@ -287,7 +311,17 @@ def cmd_evaluate(ns: argparse.Namespace) -> int:
 def cmd_plot(ns: argparse.Namespace) -> int:
     from marlcc.trainer import plots
 
-    plots.plot_curves(ns.csv, ns.out, metric=ns.metric, title=ns.title)
+    references: dict[str, dict[str, float]] = {}
+    for item in ns.reference:
+        scenario, _, assignment = item.partition(":")
+        label, sep, value = assignment.partition("=")
+        try:
+            references.setdefault(scenario, {})[label] = float(value)
+        except ValueError:
+            raise SystemExit(f"marlcc-train plot: --reference expects SCENARIO:LABEL=VALUE, got {item!r}") from None
+        if not (sep and scenario and label):
+            raise SystemExit(f"marlcc-train plot: --reference expects SCENARIO:LABEL=VALUE, got {item!r}")
+    plots.plot_curves(ns.csv, ns.out, metric=ns.metric, title=ns.title, references=references)
     print(f"wrote {ns.out}")
     return 0
 

@@ -13,7 +13,7 @@ import math
 import pathlib
 import re
 from collections import defaultdict
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -62,8 +62,10 @@ def mean_band(curves: Sequence[tuple[np.ndarray, np.ndarray]], points: int = 100
 
 
 def plot_curves(csv_paths: Iterable[pathlib.Path], out: pathlib.Path, metric: str = "episode_return",
-                title: str | None = None) -> dict[str, int]:
-    """Write a PNG of `metric` against frames, one line + band per label; returns seeds per label."""
+                title: str | None = None, references: Mapping[str, Mapping[str, float]] | None = None
+                ) -> dict[str, int]:
+    """Write a PNG of `metric` against frames, one line + band per label, and a dashed horizontal line per
+    reference (scenario -> label -> value, e.g. {"testbed": {"CACC": 161.2}}); returns seeds per label."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -74,6 +76,7 @@ def plot_curves(csv_paths: Iterable[pathlib.Path], out: pathlib.Path, metric: st
         groups[run_label(pathlib.Path(path))].append(read_curve(pathlib.Path(path), metric))
     if not groups:
         raise ValueError("no progress.csv given")
+    references = references or {}
     scenarios = sorted({label.split()[0] for label in groups})
     fig, axes = plt.subplots(1, len(scenarios), figsize=(6 * len(scenarios), 4), squeeze=False)
     for ax, scenario in zip(axes[0], scenarios, strict=True):
@@ -84,6 +87,8 @@ def plot_curves(csv_paths: Iterable[pathlib.Path], out: pathlib.Path, metric: st
             grid, mean, half = mean_band(groups[label])
             line = ax.plot(grid, mean, label=f"{label.split(' ', 1)[1]} (n={len(groups[label])})")[0]
             ax.fill_between(grid, mean - half, mean + half, color=line.get_color(), alpha=0.2)
+        for name, value in references.get(scenario, {}).items():
+            ax.axhline(value, linestyle="--", color="black", linewidth=1.0, label=f"{name} ({value:.1f})")
         ax.set_title(scenario if title is None else f"{title}: {scenario}")
         ax.set_xlabel("environment frames")
         ax.set_ylabel(metric.replace("_", " "))

@@ -97,6 +97,9 @@ class Args:
     """initial log standard deviation of the Gaussian policy in [-1, 1] action units; -2.3 is noise of ~0.1 of
     the action range: feedback linearization makes the car's acceleration the action itself, and the reward
     charges jerk, so larger noise makes standing still the best policy"""
+    init_log_std_lateral: float | None = None
+    """initial log standard deviation of the lateral action alone (None: init_log_std); the lane-keeping assist
+    holds the lane, so lateral exploration mostly touches walls"""
     log_std_bounds: tuple[float, float] = (-5.0, 0.0)
     """the policy's log standard deviation is clamped to this range"""
     noise_hold_steps: int = 1
@@ -426,6 +429,7 @@ class Learner:
                          if self.uses_shapley else None)
         self.agent = Agent(e.obs_dim, e.state_dim, e.action_dim, args.init_log_std, self.num_heads,
                            args.log_std_bounds, action_critic).to(self.device)
+        self._set_log_std()
         ppo_params = [p for n, p in self.agent.named_parameters() if not n.startswith("action_critic.")]
         self.optimizer = torch.optim.Adam(ppo_params, lr=args.learning_rate, eps=1e-5)
         self.q_optimizer = (torch.optim.Adam(action_critic.parameters(), lr=args.q_learning_rate, eps=1e-5)
@@ -444,6 +448,14 @@ class Learner:
         self._credit_seconds = 0.0
         self.pretrained = False
         self.init_source = "none"
+
+    @torch.no_grad()
+    def _set_log_std(self) -> None:
+        """The initial exploration: init_log_std, the lateral channel (action 1) init_log_std_lateral if set."""
+        log_std = self.agent.actor.log_std
+        log_std.fill_(self.args.init_log_std)
+        if self.args.init_log_std_lateral is not None and log_std.numel() > 1:
+            log_std[1] = self.args.init_log_std_lateral
 
     @property
     def uses_shapley(self) -> bool:
@@ -564,8 +576,9 @@ class Learner:
             elif truncated is not None and "final_obs" in result.info and bool(truncated.any()):
                 final = self.agent.value(result.info["final_state"], result.info["final_obs"])
                 bootstrap = torch.where(truncated.view(-1, 1, 1), final, bootstrap)
+            rewards = self.reward_streams(result, mask).float()
             for k, v in (("obs", obs), ("state", state), ("actions", action), ("means", dist.mean),
-                         ("logprobs", dist.log_prob(action).sum(-1)), ("rewards", self.reward_streams(result, mask).float()),
+                         ("logprobs", dist.log_prob(action).sum(-1)), ("rewards", rewards),
                          ("dones", done.float()), ("bootstrap", bootstrap), ("values", values), ("mask", mask)):
                 buf[k].append(v)
             self._track_episodes(result)
@@ -809,8 +822,7 @@ class Learner:
         if ckpt["dims"] != {"obs": self.env.obs_dim, "state": self.env.state_dim, "action": self.env.action_dim}:
             raise ValueError(f"checkpoint dims {ckpt['dims']} do not fit this run's env")
         self.agent.load_state_dict(ckpt["agent"])
-        with torch.no_grad():
-            self.agent.actor.log_std.fill_(self.args.init_log_std)
+        self._set_log_std()
         self.pretrained = True
         self.init_source = source
 

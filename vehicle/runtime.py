@@ -335,7 +335,7 @@ class Runtime:
                       "closing_mps": round(self.brain.ahead.closing_speed_mps, 4)},
             "peers": {"heard": [h.__dict__ for h in self.table.health(t.wall_s)], "drops": self.table.drops,
                       "accepted": self.table.accepted, "restarts": self.table.restarts,
-                      "errors": self.table.errors.counts, "signed": self.security.signer is not None},
+                      "errors": dict(self.table.errors.counts), "signed": self.security.signer is not None},
             "inputs": self.health.view(t.now_s),
             "safety": self.brain.monitor.view(),
             "estimator": est.counters.__dict__,

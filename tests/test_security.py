@@ -454,3 +454,42 @@ def test_the_hil_fleet_provisions_keys_and_with_tls_certificates_for_every_car(t
             endpoints = cfg.zenoh.listen + cfg.zenoh.connect
             assert cfg.zenoh.access_control and all(ep.startswith("tls/") for ep in endpoints)
             assert cfg.zenoh.tls_certificate.endswith(f"car{car}.pem")
+
+
+@pytest.mark.timeout(90)
+def test_a_restarted_runtime_is_heard_again_under_its_new_epoch():
+    from marlcc.vehicle.loopback import LoopbackWorld
+    from marlcc.vehicle.runtime import Runtime
+
+    world = LoopbackWorld([0.5, 2.3], seed=4).start()
+    ports = ["tcp/127.0.0.1:27571", "tcp/127.0.0.1:27572"]
+    cfgs = [world.config(car, car={"fleet": FLEET}, zenoh={"listen": [ports[i]], "connect": ports[:i]},
+                         record={"enabled": False}) for i, car in enumerate(world.cars)]
+    running: dict[int, tuple[Runtime, threading.Thread]] = {}
+
+    def start(i: int) -> Runtime:
+        rt = Runtime(cfgs[i]).open()
+        running[i] = (rt, threading.Thread(target=rt.run, daemon=True))
+        running[i][1].start()
+        return rt
+
+    def stop(i: int) -> None:
+        rt, thread = running.pop(i)
+        rt.stop_event.set()
+        thread.join(timeout=5.0)
+        rt.close()
+
+    try:
+        first, second = start(0), start(1)
+        assert wait_for(lambda: first.table.peers.get(2) is not None and first.table.peers[2].accepted > 10, 10.0)
+        old_epoch = second.epoch
+        stop(1)
+        reborn = start(1)
+        assert reborn.epoch != old_epoch  # drawn at random per start (a 1 in 2^32 chance to repeat)
+        assert wait_for(lambda: first.table.peers[2].latest.epoch == reborn.epoch, 10.0), first.table.drops
+        assert first.table.restarts == 1
+        assert first.table.drops["replayed"] == 0
+    finally:
+        for i in list(running):
+            stop(i)
+        world.close()

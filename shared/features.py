@@ -70,6 +70,21 @@ def cacc_accel(gap_m: Any, speed_mps: Any, closing_speed_mps: Any, standstill_m:
             - kd * closing_speed_mps + kff * leader_accel_mps2)
 
 
+def barrier_accel_limit(gap_m: Any, closing_speed_mps: Any, speed_mps: Any, ahead_present: Any, margin_m: float,
+                        headway_s: float, rate_per_s: float, free_mps2: float = 1.0e3) -> Any:
+    """The largest along-track acceleration that keeps the headway barrier h = gap - margin - T v >= 0
+    forward invariant (a control barrier function: dh/dt = -closing - T a >= -rate h):
+
+        a <= (rate h - closing) / T          (free_mps2 where no car is ahead)
+
+    The learned policy's safety layer: it binds only close to the car ahead or when closing fast,
+    and brakes harder the further the barrier is violated."""
+    xp = ops_for(gap_m)
+    h = gap_m - margin_m - headway_s * xp.maximum(speed_mps, 0.0)
+    bound = (rate_per_s * h - closing_speed_mps) / headway_s
+    return xp.where(ahead_present > 0.5, bound, 0.0 * bound + free_mps2)
+
+
 def cruise_accel(speed_mps: Any, target_speed_mps: Any, gain_per_s: float = 1.0) -> Any:
     """Speed tracking without a car ahead: a = k (v_target - v)."""
     return gain_per_s * (target_speed_mps - speed_mps)

@@ -104,3 +104,49 @@ def test_the_interface_travels_and_the_car_refuses_an_ablation():
         policy_meta.check_deployable(raw)
     with pytest.raises(policy_meta.PolicyMetadataError, match="expected one of"):
         policy_meta.interface({**good, policy_meta.OBSERVATION_SOURCE: "oracle"})
+
+
+def _observation(speed: float, present: float, gap: float, closing: float) -> torch.Tensor:
+    obs = torch.zeros(LAYOUT.size)
+    for name, value in (("own_speed", speed), ("ahead_present", present), ("ahead_gap", gap),
+                        ("ahead_closing_speed", closing)):
+        obs[LAYOUT.index(name)] = value / LAYOUT.features[LAYOUT.index(name)].scale
+    return obs
+
+
+def test_the_safety_layer_brakes_for_a_stopped_car_and_travels_in_the_model(trained_like_actor, tmp_path):
+    """The exported policy contains the safety layer: onnxruntime equals torch with it, a stopped car close
+    ahead makes the along-track action full braking whatever the network says, and open road leaves it."""
+    from marlcc.trainer.algos.ppo import SafetyLayer
+
+    actor = Actor(LAYOUT.size, 2, safety=SafetyLayer(0.15, 0.3, 2.0, 3.0))
+    actor.load_state_dict({**trained_like_actor.state_dict(), "safety.params": actor.safety.params}, strict=True)
+    actor.eval()
+    close = _observation(0.9, 1.0, 0.3, 0.9)
+    following = _observation(0.9, 1.0, 0.8, 0.0)
+    free = _observation(0.9, 0.0, 4.5, 0.0)
+    obs = torch.stack([close, following, free])
+    push = torch.ones(3, 2)
+    out = actor.constrain(obs, push)
+    assert out[0, 0] == -1.0 and 0.0 < out[1, 0] < 1.0 and out[2, 0] == 1.0
+    assert torch.equal(out[:, 1], push[:, 1])  # the lateral action is untouched
+    path = export.export_actor(actor, tmp_path / "safe.onnx", "testbed", "marlcc", [3.0, 1.5], commit="abc")
+    assert export.max_deviation(actor, path, count=10_000) < 1e-5
+    session, _ = export.load_policy(path)
+    got = session.run(["action"], {"obs": obs.numpy()})[0]
+    assert got[0, 0] == pytest.approx(-1.0) and np.allclose(got, actor(obs).detach().numpy(), atol=1e-6)
+
+
+def test_the_barrier_is_one_function_on_numpy_and_torch():
+    from marlcc.shared import features
+
+    rng = np.random.default_rng(3)
+    gap, closing, speed = rng.uniform(0, 3, 100), rng.uniform(-1, 1, 100), rng.uniform(0, 1.5, 100)
+    present = (rng.uniform(size=100) > 0.3).astype(float)
+    a = features.barrier_accel_limit(gap, closing, speed, present, 0.15, 0.3, 2.0)
+    b = features.barrier_accel_limit(*(torch.tensor(x) for x in (gap, closing, speed, present)), 0.15, 0.3, 2.0)
+    assert np.allclose(a, b.numpy())
+    # the barrier itself: dh/dt = -closing - T a_max = -rate h where a car is ahead
+    h = gap - 0.15 - 0.3 * speed
+    assert np.allclose((-closing - 0.3 * a)[present > 0.5], (-2.0 * h)[present > 0.5])
+    assert np.all(a[present < 0.5] >= 1e3 - 1e-9)

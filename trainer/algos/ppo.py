@@ -42,6 +42,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from marlcc.shared import features
+from marlcc.shared.observation import LAYOUT
 from marlcc.trainer import shapley
 from marlcc.trainer.env_api import StepResult, VecEnv
 
@@ -117,6 +119,13 @@ class Args:
     bc_coef: float = 0.0
     """keep the actor's mean near the pretrain controller's action on the rollout observations during PPO
     (behaviour-cloning regularized PPO; 0: off; needs pretrain_controller)"""
+    safety_layer: bool = True
+    """cap the along-track action by the headway barrier (`SafetyLayer`, in training and in the exported model);
+    only on envs that build observations with the shared layout"""
+    safety_headway_s: float = 0.3
+    """time headway T of the safety layer's barrier (J_safe's minimum headway; CACC keeps 0.6 s)"""
+    safety_rate_per_s: float = 2.0
+    """how fast the barrier may be approached (its class-K gain, 1/s)"""
     shapley_method: str = "auto"
     """auto, exact, mc or factorised (marlcc only)"""
     shapley_samples: int = 16
@@ -188,6 +197,16 @@ class Args:
         return "_".join([self.scenario, self.algorithm, *tags, f"s{self.seed}"])
 
 
+def make_safety_layer(args: Args, env: VecEnv) -> SafetyLayer | None:
+    """The safety layer for `env` (margin: half the scenario's standstill gap), None when off or when the env's
+    observations are not the shared layout's."""
+    scenario = getattr(env, "scenario", None)
+    if not args.safety_layer or scenario is None or env.obs_dim != LAYOUT.size or args.no_dgc:
+        return None
+    return SafetyLayer(0.5 * scenario.standstill_m, args.safety_headway_s, args.safety_rate_per_s,
+                       float(env.action_scale[0]))
+
+
 def make_env(args: Args) -> VecEnv:
     """The simulator's batched env for `args` (belief and DGC switched by the ablation flags)."""
     from marlcc.trainer.sim.env import FleetEnv, SimConfig
@@ -247,23 +266,61 @@ def mlp(inputs: int, outputs: int, out_std: float, hidden: tuple[int, ...] = (25
     return nn.Sequential(*layers, layer_init(nn.Linear(inputs, outputs), std=out_std))
 
 
+class SafetyLayer(nn.Module):
+    """A fixed (not learned) layer between the actor's output and the car: the along-track action is capped by
+    `shared.features.barrier_accel_limit` computed from the observation's own speed, gap and closing speed to
+    the car ahead (a control barrier function on the time headway). It is part of the policy: the simulator
+    applies it in training, and the exported model contains it, so the car runs exactly what was trained."""
+
+    def __init__(self, margin_m: float, headway_s: float, rate_per_s: float, accel_scale_mps2: float) -> None:
+        super().__init__()
+        self.index = {name: LAYOUT.index(name) for name in ("own_speed", "ahead_present", "ahead_gap",
+                                                              "ahead_closing_speed")}
+        self.scale = {name: LAYOUT.features[i].scale for name, i in self.index.items()}
+        self.register_buffer("params", torch.tensor([margin_m, headway_s, rate_per_s, accel_scale_mps2]))
+
+    def config(self) -> dict[str, float]:
+        margin, headway, rate, scale = self.params.tolist()
+        return {"margin_m": margin, "headway_s": headway, "rate_per_s": rate, "accel_scale_mps2": scale}
+
+    def limit(self, obs: torch.Tensor) -> torch.Tensor:
+        """[...] the along-track action bound in [-1, 1] units for observations [..., O]."""
+        feat = {name: obs[..., i] * self.scale[name] for name, i in self.index.items()}
+        margin, headway, rate, scale = self.params.unbind()
+        bound = features.barrier_accel_limit(feat["ahead_gap"], feat["ahead_closing_speed"], feat["own_speed"],
+                                             feat["ahead_present"], margin, headway, rate)
+        return bound / scale
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        along = torch.minimum(action[..., 0], self.limit(obs)).clamp(-1.0, 1.0)
+        return torch.cat([along.unsqueeze(-1), action[..., 1:]], dim=-1)
+
+
 class Actor(nn.Module):
-    """Decentralized Gaussian actor: local observation -> action in [-1, 1] (times action_scale = physical)."""
+    """Decentralized Gaussian actor: local observation -> action in [-1, 1] (times action_scale = physical),
+    followed by the fixed safety layer where there is one."""
 
     def __init__(self, obs_dim: int, action_dim: int, init_log_std: float = -2.3,
-                 log_std_bounds: tuple[float, float] = (-5.0, 0.0)) -> None:
+                 log_std_bounds: tuple[float, float] = (-5.0, 0.0), safety: SafetyLayer | None = None) -> None:
         super().__init__()
         self.obs_norm = RunningNorm(obs_dim)
         self.net = mlp(obs_dim, action_dim, out_std=0.01)
         self.log_std = nn.Parameter(torch.full((action_dim,), init_log_std))
         self.log_std_bounds = tuple(log_std_bounds)
+        self.safety = safety
 
     def mean(self, obs: torch.Tensor) -> torch.Tensor:
+        """The network's mean action (before the safety layer: what the Gaussian is centred on)."""
         return torch.tanh(self.net(self.obs_norm(obs)))
 
+    def constrain(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """An action in [-1, 1] through the safety layer (unchanged without one)."""
+        action = action.clamp(-1.0, 1.0)
+        return action if self.safety is None else self.safety(obs, action)
+
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        """The deterministic action (what is exported and what the car runs)."""
-        return self.mean(obs)
+        """The deterministic action (what is exported and what the car runs): the mean through the safety layer."""
+        return self.constrain(obs, self.mean(obs))
 
     def dist(self, obs: torch.Tensor) -> torch.distributions.Normal:
         mean = self.mean(obs)
@@ -319,9 +376,9 @@ class Agent(nn.Module):
 
     def __init__(self, obs_dim: int, state_dim: int, action_dim: int, init_log_std: float = -2.3,
                  heads: int = 1, log_std_bounds: tuple[float, float] = (-5.0, 0.0),
-                 action_critic: ActionCritic | None = None) -> None:
+                 action_critic: ActionCritic | None = None, safety: SafetyLayer | None = None) -> None:
         super().__init__()
-        self.actor = Actor(obs_dim, action_dim, init_log_std, log_std_bounds)
+        self.actor = Actor(obs_dim, action_dim, init_log_std, log_std_bounds, safety)
         self.critic = Critic(state_dim, obs_dim, heads)
         self.value_norm = RunningNorm(heads, clip=math.inf)
         self.action_critic = action_critic
@@ -428,7 +485,7 @@ class Learner:
         action_critic = (ActionCritic(e.state_dim, e.num_agents, e.action_dim, args.q_hidden)
                          if self.uses_shapley else None)
         self.agent = Agent(e.obs_dim, e.state_dim, e.action_dim, args.init_log_std, self.num_heads,
-                           args.log_std_bounds, action_critic).to(self.device)
+                           args.log_std_bounds, action_critic, make_safety_layer(args, e)).to(self.device)
         self._set_log_std()
         ppo_params = [p for n, p in self.agent.named_parameters() if not n.startswith("action_critic.")]
         self.optimizer = torch.optim.Adam(ppo_params, lr=args.learning_rate, eps=1e-5)
@@ -567,7 +624,7 @@ class Learner:
             dist = self.agent.actor.dist(obs)
             action = dist.mean + dist.stddev * self._exploration_noise()
             values = self.agent.value(state, obs)
-            result = e.step(action.clamp(-1.0, 1.0) * scale)
+            result = e.step(self.agent.actor.constrain(obs, action) * scale)
             done = result.done.bool()
             bootstrap = torch.zeros_like(values)
             truncated = result.info.get("truncated")
@@ -814,7 +871,8 @@ class Learner:
                 "iterations": self.iteration, "scenario": a.scenario, "env_kwargs": dict(a.env_kwargs),
                 "pretraining": a.pretrain_controller if self.pretrained and a.pretrain_controller else "none",
                 "init_from": self.init_source, "gamma": a.gamma, "init_log_std": a.init_log_std,
-                "policy_rate_hz": 20}
+                "noise_hold_steps": a.noise_hold_steps, "policy_rate_hz": 20,
+                "safety_layer": self.agent.actor.safety.config() if self.agent.actor.safety is not None else "none"}
 
     def init_from(self, ckpt: dict[str, Any], source: str = "checkpoint") -> None:
         """Fine-tuning: start from a checkpoint's networks and normalizers (fresh optimizers, this run's
@@ -844,7 +902,10 @@ def actor_from_checkpoint(ckpt: dict[str, Any]) -> Actor:
     """The trained actor of a checkpoint (for evaluation and export)."""
     dims = ckpt["dims"]
     args = ckpt.get("args", {})
-    actor = Actor(dims["obs"], dims["action"], log_std_bounds=tuple(args.get("log_std_bounds", (-5.0, 0.0))))
     prefix = "actor."
-    actor.load_state_dict({k[len(prefix):]: v for k, v in ckpt["agent"].items() if k.startswith(prefix)})
+    weights = {k[len(prefix):]: v for k, v in ckpt["agent"].items() if k.startswith(prefix)}
+    safety = SafetyLayer(*weights["safety.params"].tolist()) if "safety.params" in weights else None
+    actor = Actor(dims["obs"], dims["action"], log_std_bounds=tuple(args.get("log_std_bounds", (-5.0, 0.0))),
+                  safety=safety)
+    actor.load_state_dict(weights)
     return actor.eval()

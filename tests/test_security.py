@@ -356,11 +356,14 @@ def test_the_fleet_monitor_verifies_beliefs_counts_for_itself_and_survives_garba
                      (key(1), signed(message(car_id=1, seq=seq, stamp=now), key_of=4)),  # forged car 1
                      (f"marlcc/{FLEET}/car/²/belief", b"x"), (f"marlcc/{FLEET}/car/²/status", b"{}"),
                      (topics.STATUS.key(FLEET, 1), b"\xff\xfe"), (topics.STATUS.key(FLEET, 1), b"[1, 2]"),
+                     (topics.STATUS.key(FLEET, 1), b'{"loop": {"lag_s": "x"}, "peers": {"heard": [1]}}'),
+                     (topics.STATUS.key(FLEET, 0), b'{"loop": {"lag_s": 0.001, "missed_deadlines": 0}, '
+                                                   b'"peers": {"accepted": 5, "drops": {"stale": 1}, "heard": []}}'),
                      (key(1), b"\0" * 2_000_000)]
             for k, payload in puts:
                 peer.put(k, payload, congestion_control=zenoh.CongestionControl.BLOCK)
             time.sleep(0.01)
-        assert wait_for(lambda: len(fleet.monitor.beliefs) >= 4 * genuine and len(fleet.monitor.status) >= 2 * genuine,
+        assert wait_for(lambda: len(fleet.monitor.beliefs) >= 4 * genuine and len(fleet.monitor.status) >= 4 * genuine,
                         5.0)
         fleet._take_messages(time.monotonic())
         counts = fleet.monitor_counts()
@@ -370,8 +373,9 @@ def test_the_fleet_monitor_verifies_beliefs_counts_for_itself_and_survives_garba
     r0, r1 = fleet.records
     assert len(r0.beliefs) == genuine and r1.beliefs == [] and max(b[4] for b in r0.beliefs) == genuine
     assert message_counts(r0)["sent"] == genuine  # its own count, not a sequence span of 2e9
-    assert r0.bad_messages == 2 * genuine and r1.bad_messages == 3 * genuine  # 1 belief + 2 statuses per round
+    assert r0.bad_messages == 2 * genuine and r1.bad_messages == 4 * genuine  # 1 belief + 3 statuses per round
     assert r1.status == {} and r1.status_count == 0
+    assert r0.status_count == genuine and r0.status["peers"]["accepted"] == 5
     assert counts == {"accepted": genuine, "errors": {}, "drops": {
         "bad_signature": 2 * genuine, "unsigned": genuine, "bad_key": genuine, "oversize": genuine}}
 

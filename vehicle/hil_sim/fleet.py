@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import ctypes
 import json
+import math
 import os
 import resource
 import signal
@@ -222,6 +223,35 @@ class ProcStats:
 def _own_cpu_s() -> float:
     usage = resource.getrusage(resource.RUSAGE_SELF)
     return usage.ru_utime + usage.ru_stime
+
+
+def _number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _counts(v: Any) -> bool:
+    return isinstance(v, dict) and all(isinstance(k, str) and isinstance(n, int) for k, n in v.items())
+
+
+STATUS_FIELDS: dict[str, Callable[[Any], bool]] = {
+    "loop.lag_s": _number, "loop.max_lag_s": _number, "loop.missed_deadlines": lambda v: isinstance(v, int),
+    "peers.accepted": lambda v: isinstance(v, int), "peers.drops": _counts, "guard.counts": _counts,
+    "guard.state": lambda v: isinstance(v, str),
+    "peers.heard": lambda v: isinstance(v, list) and all(isinstance(h, dict) for h in v),
+}
+"""The status fields the launcher computes with (live view, report) and the type each must have if present."""
+
+
+def status_problem(status: dict) -> str | None:
+    """Why a car's status JSON cannot be used (a field the launcher computes with has the wrong type), or None.
+    Status messages are not signed: without TLS anyone on the network can publish one."""
+    for key, ok in STATUS_FIELDS.items():
+        value: Any = status
+        for part in key.split("."):
+            value = value.get(part) if isinstance(value, dict) else None
+        if value is not None and not ok(value):
+            return f"{key}: {value!r:.40}"
+    return None
 
 
 class Monitor:
@@ -459,7 +489,7 @@ class Fleet:
             status = json.loads(payload.decode())
         except (UnicodeDecodeError, json.JSONDecodeError):
             status = None
-        if not isinstance(status, dict):
+        if not isinstance(status, dict) or status_problem(status) is not None:
             rec.bad_messages += 1
             return
         rec.status = status
@@ -564,7 +594,10 @@ class Fleet:
             if now_mono - clock.ready_mono >= opts.duration_s:
                 return "duration", EXIT_OK
         if self.on_view is not None:
-            self.on_view(self, -1.0 if clock.ready_mono is None else now_mono - clock.ready_mono)
+            try:  # the view shows what peers sent: it must not end the run
+                self.on_view(self, -1.0 if clock.ready_mono is None else now_mono - clock.ready_mono)
+            except Exception as exc:
+                self.monitor.errors.record("live view", exc)
         return None
 
     def device_stats(self) -> dict:

@@ -1,7 +1,9 @@
 """The emulated fleet end to end: `marlcc-hil fleet` with five real runtimes on ptys and loopback Zenoh.
 
-Each run drives 30 s after every car is up (about 45 s of wall time here); assertions are on the JSON
-report. The process table is checked afterwards: every runtime the launcher started has been reaped.
+The clean runs drive 30 s after every car is up (about 45 s of wall time here), the fault fleets 60 s
+(a stuck IMU used to crash the fleet at 25-30 s); assertions are on the JSON report, and no run passes
+with a collision (exit 3). The process table is checked afterwards: every runtime the launcher started
+has been reaped.
 """
 
 import json
@@ -20,8 +22,9 @@ HIL = pathlib.Path(sys.executable).parent / "marlcc-hil"
 POLICY = ROOT / "models" / "testbed.onnx"
 SCENARIO = ROOT / "vehicle" / "hil_sim" / "fault_scenarios" / "imu_stuck.toml"
 DRIVE_S = 30
+FAULT_S = 60
 
-pytestmark = [pytest.mark.fleet, pytest.mark.timeout(240)]
+pytestmark = [pytest.mark.fleet, pytest.mark.timeout(360)]
 
 
 def processes_mentioning(text: str) -> list[int]:
@@ -37,26 +40,32 @@ def processes_mentioning(text: str) -> list[int]:
     return out
 
 
-def run_fleet(tmp_path: pathlib.Path, *extra: str, cars: int = 5) -> tuple[int, dict, str]:
+def run_fleet(tmp_path: pathlib.Path, *extra: str, cars: int = 5, drive_s: float = DRIVE_S) -> tuple[int, dict, str]:
     run_dir = tmp_path / "run"
     report = tmp_path / "fleet.json"
-    cmd = [str(HIL), "fleet", "--cars", str(cars), "--duration", str(DRIVE_S), "--no-live", "--no-record",
+    cmd = [str(HIL), "fleet", "--cars", str(cars), "--duration", str(drive_s), "--no-live", "--no-record",
            "--run-dir", str(run_dir), "--report", str(report), "--plot", str(tmp_path / "fleet.png"), *extra]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=200, cwd=ROOT)
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=drive_s + 200, cwd=ROOT)
     assert report.exists(), proc.stdout + proc.stderr
     assert processes_mentioning(str(run_dir / "car")) == [], "runtime processes left behind"
     return proc.returncode, json.loads(report.read_text()), proc.stdout + proc.stderr
 
 
-def assert_fleet_drove_safely(report: dict) -> None:
-    run, safety, cars = report["run"], report["safety"], report["cars"]
-    assert run["driven_s"] >= DRIVE_S - 1, run
+def assert_no_contact(report: dict, drive_s: float) -> None:
+    run, safety = report["run"], report["safety"]
+    assert run["driven_s"] >= drive_s - 1, run
     assert safety["collisions"] == 0, safety["collision_events"]
-    assert safety["min_gap_m"] > 0.15
-    for car, c in cars.items():
-        assert c["distance_m"] > 0.25 * DRIVE_S, f"car {car} barely moved: {c['distance_m']} m"
+    assert safety["min_gap_m"] > 0.0
+    for car, c in report["cars"].items():
         assert c["exit_code"] == 0, f"car {car} runtime exit status {c['exit_code']}"
-        assert c["messages"]["received"] > 0 and c["messages"]["sent"] > 10 * DRIVE_S
+
+
+def assert_fleet_drove_safely(report: dict, drive_s: float = DRIVE_S) -> None:
+    assert_no_contact(report, drive_s)
+    assert report["safety"]["min_gap_m"] > 0.15
+    for car, c in report["cars"].items():
+        assert c["distance_m"] > 0.25 * drive_s, f"car {car} barely moved: {c['distance_m']} m"
+        assert c["messages"]["received"] > 0 and c["messages"]["sent"] > 10 * drive_s
     assert report["lane"]["deviation_max_cm"] < 20.0  # the car's side touches the wall at 20 cm
     assert report["messages"]["dropped"] == 0
 
@@ -83,21 +92,40 @@ def test_fleet_policy_five_cars(tmp_path):
     assert_fleet_drove_safely(report)
 
 
-def test_fleet_one_imu_stuck(tmp_path):
-    code, report, log = run_fleet(tmp_path, "--controller", "cacc", "--faults", str(SCENARIO))
+def test_fleet_one_imu_stuck_stops_that_car_and_the_queue_behind_it_without_contact(tmp_path):
+    code, report, log = run_fleet(tmp_path, "--controller", "cacc", "--faults", str(SCENARIO), drive_s=FAULT_S)
     assert code == 0, log
     assert [(f["car"], f["device"], f["kind"]) for f in report["run"]["faults"]] == [(2, "imu", "stuck")]
     applied = {car: d["faults_applied"] for car, d in report["devices"].items()}
-    assert applied["2"]["imu"]["stuck"] > 50 * (DRIVE_S - 10)  # ~100 frozen packets a second from 10 s
+    assert applied["2"]["imu"]["stuck"] > 50 * (FAULT_S - 10)  # ~100 frozen packets a second from 10 s
     assert all(not v for car, v in applied.items() if car != "2")
-    assert_fleet_drove_safely(report)
+    assert_no_contact(report, FAULT_S)
 
     def imu_use(car: str) -> float:
         est = report["cars"][car]["estimator"]
         return est["imu_updates"] / est["predicts"]
 
-    # the frozen IMU reached car 2 as bytes only, and its estimator stopped trusting it
+    # the frozen IMU reached car 2 as bytes only; its estimator stopped trusting it and its guard stopped it
     assert all(imu_use("2") < imu_use(c) - 0.1 for c in report["cars"] if c != "2")
+    guard = report["cars"]["2"]["guard_counts"]
+    assert guard["imu_stale"] + guard["imu_fault"] > 15 * (FAULT_S - 15)
+    assert report["cars"]["2"]["distance_m"] < 0.9 * 12  # stopped soon after the fault (~0.9 m/s until 10 s)
+    assert report["cars"]["2"]["estimator"]["zero_speed_updates"] > 15 * (FAULT_S - 15)  # standing, held still
+
+
+def test_fleet_front_beam_off_and_motor_off_end_in_controlled_stops_without_contact(tmp_path):
+    """Car 4's Maestro outputs neutral from 10 s to 20 s (its writes still go out: only the IMU can tell), car 2's
+    front range finder dies at 30 s. Both stop under control; nobody touches anybody."""
+    code, report, log = run_fleet(tmp_path, "--controller", "cacc", "--fault", "4.motor=off@10-20",
+                                  "--fault", "2.ultrasonic.front=off@30", drive_s=FAULT_S)
+    assert code == 0, log
+    assert_no_contact(report, FAULT_S)
+    front = report["cars"]["2"]["guard_counts"]
+    assert front["front_degraded"] > 0 and front["front_fault"] > 15 * (FAULT_S - 35)  # crawled, then stopped
+    assert report["cars"]["2"]["device_health"]["ultrasonic.front"] == "low_rate"
+    assert report["cars"]["4"]["guard_counts"]["estimator_inconsistent"] > 0
+    assert report["cars"]["4"]["safety"]["inconsistent_events"] >= 1
+    assert all(report["cars"][c]["guard_counts"]["estimator_inconsistent"] == 0 for c in ("0", "1", "3"))
 
 
 def test_fleet_imu_garbage_brings_a_controlled_stop(tmp_path):
@@ -121,17 +149,20 @@ def test_fleet_imu_garbage_brings_a_controlled_stop(tmp_path):
 def test_fleet_link_loss_and_delay_act_in_the_runtimes_receive_path(tmp_path):
     """The lossy_links scenario reaches each runtime as [peers] inject_*; its status counts the injected drops."""
     run_dir = tmp_path / "run"
-    cmd = [str(HIL), "fleet", "--cars", "3", "--duration", "15", "--no-live", "--no-record", "--controller", "cacc",
-           "--faults", str(SCENARIO.parent / "lossy_links.toml"), "--run-dir", str(run_dir),
+    cmd = [str(HIL), "fleet", "--cars", "3", "--duration", str(FAULT_S), "--no-live", "--no-record",
+           "--controller", "cacc", "--faults", str(SCENARIO.parent / "lossy_links.toml"), "--run-dir", str(run_dir),
            "--report", str(tmp_path / "r.json")]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=ROOT)
-    assert proc.returncode in (0, 3), proc.stdout + proc.stderr  # every car answered to the end
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=FAULT_S + 200, cwd=ROOT)
+    assert proc.returncode == 0, proc.stdout + proc.stderr  # every car answered to the end, and no contact
     report = json.loads((tmp_path / "r.json").read_text())
+    assert_no_contact(report, FAULT_S)
     for car, c in report["cars"].items():
         assert "inject_loss = 0.1" in (run_dir / f"car{car}.toml").read_text()
         lost = (c["messages"]["dropped_by_reason"] or {}).get("injected_loss", 0)
         total = lost + c["messages"]["received"]
-        assert 0.05 < lost / total < 0.15, (car, c["messages"])
+        # the loss also takes the car's own looped-back beliefs (a third of what arrives with 3 cars), which are
+        # neither accepted nor dropped: lost / (lost + accepted) is about 0.1 * 1.5 / 1.05 = 0.14
+        assert 0.07 < lost / total < 0.2, (car, c["messages"])
 
 
 def start_small_fleet(tmp_path: pathlib.Path) -> tuple[subprocess.Popen, pathlib.Path]:

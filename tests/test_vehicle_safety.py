@@ -72,6 +72,7 @@ def test_a_dead_front_beam_crawls_then_stops_the_car():
 
 
 @pytest.mark.parametrize("inputs, state", [
+    (healthy(starting=True), "starting"),
     (healthy(actuator_ok=False), "actuator_fault"),
     (healthy(estimator_consistent=False), "estimator_inconsistent"),
     (healthy(imu_ok=False), "imu_fault"),

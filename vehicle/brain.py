@@ -330,6 +330,7 @@ class CarBrain:
             lateral_ok=not lateral or any(sample.healthy(d) for d in lateral),
             actuator_ok=sample.actuator_ok,
             estimator_consistent=mon.time_s >= mon.inconsistent_until_s,
+            starting="starting" in sample.device_health.values(),
         )
 
     def guard(self, decision: Decision, sample: Sample, dt: float) -> GuardedCommand:

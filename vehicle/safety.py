@@ -4,7 +4,8 @@ In order (the first that applies names the guard state):
 1. non-finite command -> controlled stop (`nonfinite`), counted;
 2. a reason to stop -> controlled stop: the speed set-point ramps down at `stop_decel_mps2`, the steering
    holds its last value (a car on a loop that straightened its wheels would leave the lane). Reasons, in
-   order: the last motor write failed or was late (`actuator_fault`); the estimator is invalid
+   order: a device has not yet shown its rate for a whole window after start-up (`starting`); the last
+   motor write failed or was late (`actuator_fault`); the estimator is invalid
    (`max_position_std_m`) or inconsistent with the IMU (`estimator_inconsistent`: IMU updates rejected
    tick after tick); the IMU is stale or unhealthy (`imu_stale`, `imu_fault`: wrong rate, frozen, garbage);
    no healthy side or angled beam to keep the lane with (`ranges_stale`, `ranges_fault`); the front beam
@@ -31,7 +32,7 @@ from marlcc.shared.model import VehicleParams
 from marlcc.vehicle.config import SafetySection
 
 OK = "ok"
-STOP_REASONS = ("actuator_fault", "estimator_invalid", "estimator_inconsistent", "imu_stale", "imu_fault",
+STOP_REASONS = ("starting", "actuator_fault", "estimator_invalid", "estimator_inconsistent", "imu_stale", "imu_fault",
                 "ranges_stale", "ranges_fault", "front_fault")
 CREEP_MPS = 0.05
 """A stopping speed below this is 0 (no creeping up to the car ahead)."""
@@ -70,6 +71,8 @@ class GuardInputs:
     """The last motor write went out in time."""
     estimator_consistent: bool = True
     """The IMU agrees with the belief (not rejected tick after tick)."""
+    starting: bool = False
+    """A device has not yet shown a whole window at its rate since start-up."""
 
 
 @dataclass(frozen=True)
@@ -94,6 +97,7 @@ class SafetyGuard:
     def reason_to_stop(self, g: GuardInputs) -> str | None:
         lim = self.limits
         checks = (
+            (g.starting, "starting"),
             (not g.actuator_ok, "actuator_fault"),
             (not g.estimator_valid, "estimator_invalid"),
             (not g.estimator_consistent, "estimator_inconsistent"),

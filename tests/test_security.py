@@ -275,6 +275,10 @@ def test_a_hostile_peer_cannot_steer_a_car_and_the_check_would_catch_one_that_co
         tap = attacker.declare_subscriber(key(2), lambda sample: captured.append(sample.payload.to_bytes()))
         assert wait_for(lambda: captured, 5.0)
         stolen = keys.Signer(2, FLEET, keys.read_private_key(world.security(FLEET, 2)["key_file"]))
+        # The attacker must be connected to both cars before the counted flood: probe until both count a bad key.
+        probes = [dict(rt.table.drops) for rt in runtimes]
+        assert wait_for(lambda: (attacker.put(f"marlcc/{FLEET}/car/x/belief", b""), all(
+            rt.table.drops["bad_key"] > probes[i]["bad_key"] for i, rt in enumerate(runtimes)))[1], 5.0)
 
         def phantom(seq: int, signer_id: int = 2) -> belief.Belief:
             own = first.brain.estimator.mean
@@ -306,11 +310,11 @@ def test_a_hostile_peer_cannot_steer_a_car_and_the_check_would_catch_one_that_co
             time.sleep(0.05)
         expected = {"unsigned": 40, "unknown_key": 40, "wrong_key": 40, "bad_signature": 40, "bad_key": 80,
                     "malformed": 80, "oversize": 40}
-        assert wait_for(lambda: all(first.table.drops[r] - before[0][r] >= n for r, n in expected.items()), 5.0), \
-            first.table.drops
-        assert first.table.drops["replayed"] > before[0]["replayed"]
         # Car 2 ignores everything on its own key, and counts what came on the others.
-        assert second.table.drops["bad_key"] - before[1]["bad_key"] >= 80
+        assert wait_for(lambda: all(first.table.drops[r] - before[0][r] >= n for r, n in expected.items())
+                        and second.table.drops["bad_key"] - before[1]["bad_key"] >= 80, 5.0), \
+            (first.table.drops, second.table.drops)
+        assert first.table.drops["replayed"] > before[0]["replayed"]
         assert first.table.drops["error"] == 0 and not first.table.errors.counts
         assert first.table.peers[2].latest.seq < 10**6 and first.table.peers[2].accepted > accepted_before + 20
         # The real gap is about 1.4 m (CACC wants 0.3 m + 0.6 s x speed); the phantom's would be about 0.05 m.
@@ -338,7 +342,11 @@ def test_a_hostile_peer_cannot_steer_a_car_and_the_check_would_catch_one_that_co
 
 
 @pytest.mark.timeout(60)
-def test_the_fleet_monitor_verifies_beliefs_counts_for_itself_and_survives_garbage(tmp_path):
+def status_signer(car_id: int) -> keys.Signer:
+    return keys.Signer(car_id, FLEET, keyring.private_key(car_id))
+
+
+def test_the_fleet_monitor_verifies_beliefs_and_statuses_counts_for_itself_and_survives_garbage(tmp_path):
     from marlcc.vehicle.hil_sim.fleet import Fleet, FleetOptions, Monitor
     from marlcc.vehicle.hil_sim.report import message_counts
 
@@ -350,20 +358,27 @@ def test_the_fleet_monitor_verifies_beliefs_counts_for_itself_and_survives_garba
         genuine = 30
         for seq in range(1, genuine + 1):
             now = time.time()
+            good_status = status_signer(0).sign_status(
+                b'{"car_id": 0, "wall_s": %.3f, "loop": {"lag_s": 0.001, "missed_deadlines": 0}, '
+                b'"peers": {"accepted": %d, "drops": {"stale": 1}, "heard": []}}' % (now, seq))
             puts = [(key(0), signed(message(car_id=0, seq=seq, stamp=now)))]
             puts += [(key(0), signed(message(car_id=0, seq=10**9 + seq, stamp=now), key_of=1)),  # hijack, bad signature
                      (key(0), belief.encode(message(car_id=0, seq=2 * 10**9, stamp=now))),  # unsigned
                      (key(1), signed(message(car_id=1, seq=seq, stamp=now), key_of=4)),  # forged car 1
                      (f"marlcc/{FLEET}/car/²/belief", b"x"), (f"marlcc/{FLEET}/car/²/status", b"{}"),
                      (topics.STATUS.key(FLEET, 1), b"\xff\xfe"), (topics.STATUS.key(FLEET, 1), b"[1, 2]"),
-                     (topics.STATUS.key(FLEET, 1), b'{"loop": {"lag_s": "x"}, "peers": {"heard": [1]}}'),
-                     (topics.STATUS.key(FLEET, 0), b'{"loop": {"lag_s": 0.001, "missed_deadlines": 0}, '
-                                                   b'"peers": {"accepted": 5, "drops": {"stale": 1}, "heard": []}}'),
+                     (topics.STATUS.key(FLEET, 1), status_signer(1).sign_status(  # signed, wrong types
+                         b'{"car_id": 1, "wall_s": %.3f, "loop": {"lag_s": "x"}, "peers": {"heard": [1]}}' % now)),
+                     (topics.STATUS.key(FLEET, 0), good_status),
+                     (topics.STATUS.key(FLEET, 0), good_status),  # replayed: not later than the last one
+                     (topics.STATUS.key(FLEET, 0), b'{"car_id": 0, "wall_s": %.3f}' % now),  # unsigned
+                     (topics.STATUS.key(FLEET, 0),  # signed by car 1
+                      status_signer(1).sign_status(b'{"car_id": 0, "wall_s": %.3f}' % now)),
                      (key(1), b"\0" * 2_000_000)]
             for k, payload in puts:
                 peer.put(k, payload, congestion_control=zenoh.CongestionControl.BLOCK)
             time.sleep(0.01)
-        assert wait_for(lambda: len(fleet.monitor.beliefs) >= 4 * genuine and len(fleet.monitor.status) >= 4 * genuine,
+        assert wait_for(lambda: len(fleet.monitor.beliefs) >= 4 * genuine and len(fleet.monitor.status) >= 7 * genuine,
                         5.0)
         fleet._take_messages(time.monotonic())
         counts = fleet.monitor_counts()
@@ -373,9 +388,10 @@ def test_the_fleet_monitor_verifies_beliefs_counts_for_itself_and_survives_garba
     r0, r1 = fleet.records
     assert len(r0.beliefs) == genuine and r1.beliefs == [] and max(b[4] for b in r0.beliefs) == genuine
     assert message_counts(r0)["sent"] == genuine  # its own count, not a sequence span of 2e9
-    assert r0.bad_messages == 2 * genuine and r1.bad_messages == 4 * genuine  # 1 belief + 3 statuses per round
+    # per round: car 0: 2 beliefs + 3 statuses (replayed, unsigned, car 1's key); car 1: 1 belief + 3 statuses
+    assert r0.bad_messages == 5 * genuine and r1.bad_messages == 4 * genuine
     assert r1.status == {} and r1.status_count == 0
-    assert r0.status_count == genuine and r0.status["peers"]["accepted"] == 5
+    assert r0.status_count == genuine and r0.status["peers"]["accepted"] == genuine
     assert counts == {"accepted": genuine, "errors": {}, "drops": {
         "bad_signature": 2 * genuine, "unsigned": genuine, "bad_key": genuine, "oversize": genuine}}
 
@@ -400,25 +416,30 @@ def test_mtls_and_access_control_admit_only_fleet_members_each_on_its_own_keys(t
     plain = zenoh.open(zenoh_config([], ["tcp/127.0.0.1:27561", "tcp/127.0.0.1:27562"], False))
     try:
         received: dict[str, list[bytes]] = {"guarded": [], "open": []}
+        car3_heard = []  # what the guarded car 1 sends car 3: proof that car 3 is connected to it
+        tap = car3.declare_subscriber(key(1), lambda sample: car3_heard.append(sample.payload.to_bytes()))
 
         def heard() -> bool:
             for name, link in (("guarded", guarded), ("open", open_)):
                 received[name] += [p for _, p in link.take()]
-            return all(any(p.startswith(b"car2") for p in r) for r in received.values())
+            return (all(any(p.startswith(b"car2") for p in r) for r in received.values())
+                    and any(p.startswith(b"car3") for p in received["open"]) and bool(car3_heard))
 
         def put_all(i: int) -> None:
             car2.publish_belief(b"car2 %d" % i)
+            guarded.publish_belief(b"car1 %d" % i)
             for session, tag in ((car3, b"car3"), (no_cert, b"nocert"), (plain, b"plain")):
                 session.put(key(2), tag + b" %d" % i, congestion_control=zenoh.CongestionControl.BLOCK)
 
-        assert wait_for(lambda: (put_all(0), heard())[1], 10.0), received
+        assert wait_for(lambda: (put_all(0), heard())[1], 15.0), (received, car3_heard)
         for i in range(1, 21):
             put_all(i)
         time.sleep(0.5)
         heard()
-        tags = {name: {p.split()[0] for p in payloads} for name, payloads in received.items()}
+        tags = {name: {p.split()[0] for p in payloads} - {b"car1"} for name, payloads in received.items()}  # own
         assert tags["guarded"] == {b"car2"}, tags
         assert tags["open"] == {b"car2", b"car3"}, tags  # without access control car 3 could put on car 2's key
+        tap.undeclare()
     finally:
         for session in (car3, no_cert, plain):
             session.close()

@@ -12,6 +12,8 @@
 - What is signed: a context string naming the message kind and the fleet, then the message's signed bytes
   (`shared.belief`: everything but the signature, so car id, epoch, sequence number and stamp are covered).
   The fleet in the context keeps a message of one fleet from verifying in another that shares keys.
+- A status message (shared.topics.STATUS) is its JSON text followed by a 64-byte signature over a context
+  with the fleet and the car id, then the text (`Signer.sign_status`, `Roster.open_status`).
 
 Loading errors are `ConfigError`s naming the config key; verification never raises.
 """
@@ -35,11 +37,17 @@ from marlcc.shared import topics
 from marlcc.vehicle.config import CarConfig, ConfigError
 
 CONTEXT = b"marlcc belief v2\0"
+STATUS_CONTEXT = b"marlcc status v1\0"
 
 
 def context(fleet: str) -> bytes:
     """The bytes signed before every belief of `fleet`."""
     return CONTEXT + fleet.encode() + b"\0"
+
+
+def status_context(fleet: str, car_id: int) -> bytes:
+    """The bytes signed before car `car_id`'s status JSON."""
+    return STATUS_CONTEXT + fleet.encode() + b"\0" + str(car_id).encode() + b"\0"
 
 
 def public_text(key: Ed25519PublicKey) -> str:
@@ -93,6 +101,10 @@ class Signer:
     def sign(self, signed_bytes: bytes) -> bytes:
         return self.key.sign(context(self.fleet) + signed_bytes)
 
+    def sign_status(self, text: bytes) -> bytes:
+        """A status message: the JSON text, then its signature."""
+        return text + self.key.sign(status_context(self.fleet, self.car_id) + text)
+
 
 class Roster:
     """Car id -> public key of one fleet; `verify` checks a decoded belief's signature and never raises."""
@@ -120,6 +132,18 @@ class Roster:
         except (InvalidSignature, ValueError, TypeError):
             return False
         return True
+
+    def open_status(self, car_id: int, payload: bytes) -> bytes | None:
+        """The JSON text of a status message signed by car `car_id`'s roster key, else None. Never raises."""
+        key = self.keys.get(car_id)
+        if key is None or not isinstance(payload, bytes) or len(payload) <= belief_codec.SIGNATURE_SIZE:
+            return None
+        text, signature = payload[: -belief_codec.SIGNATURE_SIZE], payload[-belief_codec.SIGNATURE_SIZE :]
+        try:
+            key.verify(signature, status_context(self.fleet, car_id) + text)
+        except (InvalidSignature, ValueError, TypeError):
+            return None
+        return text
 
     def to_toml(self) -> str:
         lines = [f"fleet = {json.dumps(self.fleet)}", "", "[cars]"]

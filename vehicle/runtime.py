@@ -346,7 +346,9 @@ class Runtime:
         if t.now_s < self._next_status_s:
             return
         self._next_status_s = t.now_s + self.cfg.loop.status_period_s
-        self.link.publish_status(dumps(self.status(t)))
+        payload = dumps(self.status(t))
+        signer = self.security.signer
+        self.link.publish_status(signer.sign_status(payload) if signer else payload)
 
 
 def belief_to_dict(m: belief_codec.Belief) -> dict[str, Any]:

@@ -242,9 +242,13 @@ STATUS_FIELDS: dict[str, Callable[[Any], bool]] = {
 """The status fields the launcher computes with (live view, report) and the type each must have if present."""
 
 
+STATUS_FRESH_S = 5.0
+"""A status whose wall_s is further than this from the launcher's clock is refused (stale, replayed, forged)."""
+
+
 def status_problem(status: dict) -> str | None:
     """Why a car's status JSON cannot be used (a field the launcher computes with has the wrong type), or None.
-    Status messages are not signed: without TLS anyone on the network can publish one."""
+    (Checked after the signature: a buggy car must not end the run either.)"""
     for key, ok in STATUS_FIELDS.items():
         value: Any = status
         for part in key.split("."):
@@ -309,6 +313,8 @@ class CarRecord:
     status_count: int = 0
     last_status_s: float | None = None
     """Monotonic time of the latest status."""
+    last_status_wall_s: float = -math.inf
+    """The car's own wall_s in its latest accepted status (a status must be later to be accepted)."""
     beliefs: list[tuple[float, float, np.ndarray, np.ndarray, int]] = field(default_factory=list)
     """(receive wall time, stamp, mean [5], cov [5, 5], seq) of every belief the monitor accepted (verified)."""
     bad_messages: int = 0
@@ -481,18 +487,25 @@ class Fleet:
                 self.records[car].bad_messages += 1
 
     def _take_status(self, key: str, payload: bytes, now_mono: float) -> None:
+        """A car's status, used only if signed by that car's key, fresh (wall_s within STATUS_FRESH_S of the
+        launcher's clock and later than the last one: a replayed status cannot keep a dead car "answering") and
+        of the right shape."""
+        assert self.monitor is not None
         car = topics.STATUS.car_id(key, self.fleet_name, len(self.records) - 1)
         if car is None:
             return
         rec = self.records[car]
+        text = self.monitor.table.roster.open_status(car, payload)
         try:
-            status = json.loads(payload.decode())
+            status = json.loads(text.decode()) if text is not None else None
         except (UnicodeDecodeError, json.JSONDecodeError):
             status = None
-        if not isinstance(status, dict) or status_problem(status) is not None:
+        wall = status.get("wall_s") if isinstance(status, dict) else None
+        if (not isinstance(status, dict) or status_problem(status) is not None or status.get("car_id") != car
+                or not _number(wall) or wall <= rec.last_status_wall_s or abs(time.time() - wall) > STATUS_FRESH_S):
             rec.bad_messages += 1
             return
-        rec.status = status
+        rec.status, rec.last_status_wall_s = status, wall
         rec.status_count += 1
         rec.last_status_s = now_mono
 

@@ -166,12 +166,18 @@ def test_the_front_beam_is_implausible_when_it_sees_through_the_walls():
     b.estimator.reset(np.array([4.0, 0.0, 0.0, 0.5, 0.4]), np.diag([1e-4, 1e-4, 1e-4, 1e-4, 1e-4]))  # in a loop
     wall_min, wall_max = b.wall_range_spread()["front"]
     assert wall_max < 2.0, "the front beam sees the loop's outer wall"
-    for k in range(12):
+    for k in range(40):
         far = wall_max + 0.6
         sample = Sample(ranges_new={"front": far}, ranges_fresh={"front": far}, device_health=dict(ALL_OK))
         b.monitor.time_s = 0.1 * k
         b._range_obstacle(sample)
     assert b.monitor.front_implausible() and not b.guard_inputs(sample).front_ok
+    brief = brain()
+    brief.estimator.reset(b.estimator.mean, b.estimator.cov)
+    for k in range(40):  # a second of it (a belief briefly off), then readings the walls explain
+        r = wall_max + 0.6 if k < 10 else 0.5 * (wall_min + wall_max)
+        brief._range_obstacle(Sample(ranges_new={"front": r}, ranges_fresh={"front": r}, device_health=dict(ALL_OK)))
+        assert not brief.monitor.front_implausible()
 
 
 def test_a_failed_motor_write_is_an_actuator_fault_and_the_belief_stops_trusting_the_command():

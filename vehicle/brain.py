@@ -81,8 +81,9 @@ FORWARD_CORRIDOR_M = 0.08
 """An angled beam's obstacle counts when it lies within the car's half width plus this of the car's axis."""
 UNUSABLE = ("high_rate", "byte_rate", "errors", "stuck", "implausible")
 """Beam health states whose readings the estimator does not take (a low rate still gives good readings)."""
-THROUGH_WALL_WINDOW = 10
-"""Front readings over which seeing through walls is judged (1 s at 10 Hz); more than half: implausible."""
+THROUGH_WALL_WINDOW = 30
+"""Front readings over which seeing through walls is judged (3 s at 10 Hz; a belief that is briefly off makes a
+good beam look through a wall for a second or so); more than two thirds of them: implausible."""
 
 
 @dataclass
@@ -103,8 +104,8 @@ class SafetyMonitor:
     inconsistent_events: int = 0
 
     def front_implausible(self) -> bool:
-        return len(self.through_wall) >= THROUGH_WALL_WINDOW // 2 and sum(self.through_wall) > len(
-            self.through_wall) // 2
+        n = len(self.through_wall)
+        return n >= THROUGH_WALL_WINDOW // 2 and 3 * sum(self.through_wall) > 2 * n
 
     def view(self) -> dict:
         return {"range_obstacle_m": self.range_obstacle_m, "wall_min_m": round(self.wall_min_m, 3),

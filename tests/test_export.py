@@ -106,29 +106,35 @@ def test_the_interface_travels_and_the_car_refuses_an_ablation():
         policy_meta.interface({**good, policy_meta.OBSERVATION_SOURCE: "oracle"})
 
 
-def _observation(speed: float, present: float, gap: float, closing: float) -> torch.Tensor:
+def _observation(speed: float, present: float, gap: float, closing: float, conflict: float = 10.0,
+                 other: float = 10.0, other_speed: float = 0.0) -> torch.Tensor:
     obs = torch.zeros(LAYOUT.size)
     for name, value in (("own_speed", speed), ("ahead_present", present), ("ahead_gap", gap),
-                        ("ahead_closing_speed", closing)):
+                        ("ahead_closing_speed", closing), ("conflict_distance", conflict),
+                        ("conflict_other_distance", other), ("conflict_other_speed", other_speed)):
         obs[LAYOUT.index(name)] = value / LAYOUT.features[LAYOUT.index(name)].scale
     return obs
 
 
 def test_the_safety_layer_brakes_for_a_stopped_car_and_travels_in_the_model(trained_like_actor, tmp_path):
     """The exported policy contains the safety layer: onnxruntime equals torch with it, a stopped car close
-    ahead makes the along-track action full braking whatever the network says, and open road leaves it."""
+    ahead, or a crossing the car must yield at, makes the along-track action braking whatever the network says,
+    and open road leaves it."""
     from marlcc.trainer.algos.ppo import SafetyLayer
 
-    actor = Actor(LAYOUT.size, 2, safety=SafetyLayer(0.15, 0.3, 2.0, 3.0))
+    actor = Actor(LAYOUT.size, 2, safety=SafetyLayer(0.15, 0.3, 2.0, 3.0, 0.5, 1.0))
     actor.load_state_dict({**trained_like_actor.state_dict(), "safety.params": actor.safety.params}, strict=True)
     actor.eval()
     close = _observation(0.9, 1.0, 0.3, 0.9)
     following = _observation(0.9, 1.0, 0.8, 0.0)
     free = _observation(0.9, 0.0, 4.5, 0.0)
-    obs = torch.stack([close, following, free])
-    push = torch.ones(3, 2)
+    crossing = _observation(0.9, 0.0, 4.5, 0.0, conflict=0.8, other=0.3, other_speed=0.9)  # the other is first
+    first = _observation(0.9, 0.0, 4.5, 0.0, conflict=0.3, other=0.8, other_speed=0.9)  # this car is first
+    obs = torch.stack([close, following, free, crossing, first])
+    push = torch.ones(5, 2)
     out = actor.constrain(obs, push)
     assert out[0, 0] == -1.0 and 0.0 < out[1, 0] < 1.0 and out[2, 0] == 1.0
+    assert out[3, 0] == -1.0 and out[4, 0] == 1.0
     assert torch.equal(out[:, 1], push[:, 1])  # the lateral action is untouched
     path = export.export_actor(actor, tmp_path / "safe.onnx", "testbed", "marlcc", [3.0, 1.5], commit="abc")
     assert export.max_deviation(actor, path, count=10_000) < 1e-5

@@ -46,6 +46,8 @@ from marlcc.shared import features
 from marlcc.shared.observation import LAYOUT
 from marlcc.trainer import shapley
 from marlcc.trainer.env_api import StepResult, VecEnv
+from marlcc.trainer.sim import controllers
+from marlcc.trainer.sim.controllers import ControllerConfig
 
 ALGORITHMS = ("marlcc", "mappo", "ippo")
 
@@ -203,8 +205,9 @@ def make_safety_layer(args: Args, env: VecEnv) -> SafetyLayer | None:
     scenario = getattr(env, "scenario", None)
     if not args.safety_layer or scenario is None or env.obs_dim != LAYOUT.size or args.no_dgc:
         return None
+    ctrl = env.ctrl
     return SafetyLayer(0.5 * scenario.standstill_m, args.safety_headway_s, args.safety_rate_per_s,
-                       float(env.action_scale[0]))
+                       float(env.action_scale[0]), ctrl.stop_margin_m, ctrl.clearance_s)
 
 
 def make_env(args: Args) -> VecEnv:
@@ -268,28 +271,34 @@ def mlp(inputs: int, outputs: int, out_std: float, hidden: tuple[int, ...] = (25
 
 class SafetyLayer(nn.Module):
     """A fixed (not learned) layer between the actor's output and the car: the along-track action is capped by
-    `shared.features.barrier_accel_limit` computed from the observation's own speed, gap and closing speed to
-    the car ahead (a control barrier function on the time headway). It is part of the policy: the simulator
-    applies it in training, and the exported model contains it, so the car runs exactly what was trained."""
+    `shared.features.barrier_accel_limit`, a control barrier on the time headway to what is ahead, computed from
+    the policy's own observation. What is ahead is the car ahead or, where the first-come-first-served rule says
+    the car must yield at the next crossing, its stop point (`controllers.fcfs_terms`, the rule the classical
+    baseline uses). The layer never accelerates: it only lowers the network's along-track action. It is part of
+    the policy: the simulator applies it in training and the exported model contains it, so the car runs what was
+    trained."""
 
-    def __init__(self, margin_m: float, headway_s: float, rate_per_s: float, accel_scale_mps2: float) -> None:
+    PARAMS = ("margin_m", "headway_s", "rate_per_s", "accel_scale_mps2", "stop_margin_m", "clearance_s")
+
+    def __init__(self, margin_m: float, headway_s: float, rate_per_s: float, accel_scale_mps2: float,
+                 stop_margin_m: float, clearance_s: float) -> None:
         super().__init__()
-        self.index = {name: LAYOUT.index(name) for name in ("own_speed", "ahead_present", "ahead_gap",
-                                                              "ahead_closing_speed")}
-        self.scale = {name: LAYOUT.features[i].scale for name, i in self.index.items()}
-        self.register_buffer("params", torch.tensor([margin_m, headway_s, rate_per_s, accel_scale_mps2]))
+        self.values = dict(zip(self.PARAMS, (float(margin_m), float(headway_s), float(rate_per_s),
+                                             float(accel_scale_mps2), float(stop_margin_m), float(clearance_s)),
+                               strict=True))
+        self.register_buffer("params", torch.tensor([self.values[k] for k in self.PARAMS]))
+        self.crossing = ControllerConfig(standstill_m=margin_m, stop_margin_m=stop_margin_m, clearance_s=clearance_s)
 
     def config(self) -> dict[str, float]:
-        margin, headway, rate, scale = self.params.tolist()
-        return {"margin_m": margin, "headway_s": headway, "rate_per_s": rate, "accel_scale_mps2": scale}
+        return dict(self.values)
 
     def limit(self, obs: torch.Tensor) -> torch.Tensor:
         """[...] the along-track action bound in [-1, 1] units for observations [..., O]."""
-        feat = {name: obs[..., i] * self.scale[name] for name, i in self.index.items()}
-        margin, headway, rate, scale = self.params.unbind()
-        bound = features.barrier_accel_limit(feat["ahead_gap"], feat["ahead_closing_speed"], feat["own_speed"],
-                                             feat["ahead_present"], margin, headway, rate)
-        return bound / scale
+        v = self.values
+        speed, gap, closing, present = controllers.leader_terms(obs, self.crossing)
+        bound = features.barrier_accel_limit(gap, closing, speed, present.float(), v["margin_m"], v["headway_s"],
+                                             v["rate_per_s"])
+        return bound / v["accel_scale_mps2"]
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         along = torch.minimum(action[..., 0], self.limit(obs)).clamp(-1.0, 1.0)

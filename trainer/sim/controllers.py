@@ -61,7 +61,8 @@ def fcfs_terms(speed, gap, closing, present, conflict_dist, other_dist, other_sp
     return (torch.where(use_stop, stop_gap, gap), torch.where(use_stop, speed, closing), present | use_stop)
 
 
-def _leader_terms(obs: torch.Tensor, cfg: ControllerConfig):
+def leader_terms(obs: torch.Tensor, cfg: ControllerConfig):
+    """(speed, gap, closing speed, present) of what a controller follows, decoded from observations [..., O]."""
     speed = decode(obs, "own_speed")
     other = decode(obs, "conflict_other_distance")
     gap, closing, present = fcfs_terms(speed, decode(obs, "ahead_gap"), decode(obs, "ahead_closing_speed"),
@@ -73,7 +74,7 @@ def _leader_terms(obs: torch.Tensor, cfg: ControllerConfig):
 
 def cacc_actions(obs: torch.Tensor, cfg: ControllerConfig, lateral: torch.Tensor | None = None) -> torch.Tensor:
     """[..., 2] virtual controls: CACC on the car ahead (cruise to the target speed without one)."""
-    speed, gap, closing, present = _leader_terms(obs, cfg)
+    speed, gap, closing, present = leader_terms(obs, cfg)
     target = decode(obs, "target_speed")
     follow = features.cacc_accel(gap, speed, closing, cfg.standstill_m, cfg.time_headway_s, cfg.kp, cfg.kd)
     cruise = features.cruise_accel(speed, target)
@@ -85,7 +86,7 @@ def cacc_actions(obs: torch.Tensor, cfg: ControllerConfig, lateral: torch.Tensor
 def idm_actions(obs: torch.Tensor, idm: IdmParams, cfg: ControllerConfig,
                 lateral: torch.Tensor | None = None) -> torch.Tensor:
     """[..., 2] virtual controls of the Intelligent Driver Model (with FCFS yielding if configured)."""
-    speed, gap, closing, present = _leader_terms(obs, cfg)
+    speed, gap, closing, present = leader_terms(obs, cfg)
     along = features.idm_accel(gap, speed, closing, present.float(), idm.desired_speed_mps, idm.time_headway_s,
                                idm.standstill_m, idm.max_accel_mps2, idm.comfort_decel_mps2, idm.exponent)
     along = along.clamp(-cfg.max_accel_mps2, cfg.max_accel_mps2)

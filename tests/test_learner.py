@@ -87,7 +87,7 @@ class LinePlatoon:
 def small_args(**kw) -> ppo.Args:
     base = dict(scenario="line", algorithm="marlcc", seed=3, num_envs=16, num_steps=40, total_env_steps=16 * 40 * 12,
                 update_epochs=4, num_minibatches=4, learning_rate=1e-3, anneal_lr=False, shapley_samples=16,
-                init_log_std=-1.0)  # LinePlatoon charges no jerk: wider exploration than the fleet's default
+                init_log_std=-1.0, init_log_std_lateral=None, noise_hold_steps=1)  # LinePlatoon charges no jerk
     base.update(kw)
     return ppo.Args(**base)
 

@@ -80,10 +80,11 @@ class Args:
     continuing: bool = False
     """True: bootstrap through episode ends into the reset state (one continuing task). The default is episodic:
     a collision ends the return, only the time limit bootstraps (a crash then costs all the reward it forgoes)"""
-    num_minibatches: int = 4
+    num_minibatches: int = 16
     """minibatches per epoch (over all learning agents' samples)"""
-    update_epochs: int = 4
-    """PPO epochs per iteration"""
+    update_epochs: int = 10
+    """PPO epochs per iteration (with 16 minibatches: 160 gradient steps per rollout, as CleanRL's continuous PPO
+    takes per 2048 samples; 4 x 4 left the policy moving at an approximate KL of ~0.004 per iteration)"""
     clip_coef: float = 0.2
     """PPO ratio clip"""
     clip_value: bool = True
@@ -97,16 +98,17 @@ class Args:
     """gradient clipping norm"""
     target_kl: float | None = 0.05
     """stop the update of an iteration early once a minibatch's approximate KL exceeds this (None: never)"""
-    init_log_std: float = -2.3
-    """initial log standard deviation of the Gaussian policy in [-1, 1] action units; -2.3 is noise of ~0.1 of
-    the action range: feedback linearization makes the car's acceleration the action itself, and the reward
-    charges jerk, so larger noise makes standing still the best policy"""
-    init_log_std_lateral: float | None = None
+    init_log_std: float = -1.2
+    """initial log standard deviation of the Gaussian policy in [-1, 1] action units (-1.2: 0.3 of the range,
+    held for noise_hold_steps). Feedback linearization makes the car's acceleration the action itself and the
+    reward charges jerk: noise redrawn every step must stay near 0.1 of the range (-2.3) or standing still is the
+    best policy; held for 10 steps, 0.3 costs the same jerk"""
+    init_log_std_lateral: float | None = -2.3
     """initial log standard deviation of the lateral action alone (None: init_log_std); the lane-keeping assist
     holds the lane, so lateral exploration mostly touches walls"""
     log_std_bounds: tuple[float, float] = (-5.0, 0.0)
     """the policy's log standard deviation is clamped to this range"""
-    noise_hold_steps: int = 1
+    noise_hold_steps: int = 10
     """exploration noise held for this many steps (1: redrawn every step); the action is the actor's mean at each
     step plus a noise drawn every k steps (as gSDE's sample frequency), so the car's jerk pays for exploration
     once per k steps and an exploratory brake or push lasts long enough to change what happens"""

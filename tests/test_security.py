@@ -15,7 +15,14 @@ from test_vehicle_runtime import wait_for
 from marlcc.shared import belief, topics
 from marlcc.vehicle import keys
 from marlcc.vehicle.config import ConfigError, from_dict
-from marlcc.vehicle.peers import PeerLink, PeerTable, TransportSecurity, access_control_rules, zenoh_config
+from marlcc.vehicle.peers import (
+    MAX_PER_KEY,
+    PeerLink,
+    PeerTable,
+    TransportSecurity,
+    access_control_rules,
+    zenoh_config,
+)
 
 FLEET = "sec"
 NOW = 5000.0
@@ -143,6 +150,17 @@ def test_replays_are_dropped_and_a_restarted_car_is_accepted_with_its_new_epoch(
     assert t.drops["replayed"] == 3 and t.accepted == 3
 
 
+def test_a_flood_of_forged_signatures_is_cut_at_the_ticks_budget_of_checks():
+    t = PeerTable(FLEET, 1, 0, 0.5, 1.0, keyring.roster(FLEET), max_verifications_per_tick=3)
+    t.new_tick()
+    forged = [accept(t, signed(message(seq=10 + i, stamp=NOW), key_of=4)) for i in range(6)]
+    assert forged == ["bad_signature"] * 3 + ["flood"] * 3
+    assert accept(t, signed(message(seq=20, stamp=NOW))) == "flood"  # the genuine one too, in this tick
+    assert accept(t, belief.encode(message(seq=21, stamp=NOW))) == "unsigned"  # cheap checks still run
+    t.new_tick()
+    assert accept(t, signed(message(seq=22, stamp=NOW))) is None and t.drops["flood"] == 4
+
+
 def test_a_table_without_a_roster_accepts_nothing():
     t = PeerTable(FLEET, 1, 0, 0.5, 1.0, keys.Roster(FLEET, {}))
     assert accept(t, signed(message())) == "bad_key" and t.accepted == 0
@@ -233,12 +251,25 @@ class FakeSample:
     payload = BrokenPayload()
 
 
+class Sample:
+    def __init__(self, key_expr: str, payload: bytes) -> None:
+        self.key_expr, self.payload = key_expr, zenoh.ZBytes(payload)
+
+
 def test_an_exception_in_the_zenoh_callback_is_counted_and_survived():
     link = PeerLink(FLEET, 1, listen=["tcp/127.0.0.1:27531"], connect=[])
     try:
         for _ in range(3):
             link._on_sample(FakeSample())
         assert link.errors.counts == {"callback:MemoryError": 3} and link.take() == []
+        # A burst on one key is cut in the callback (no copy), per key and per take.
+        for i in range(MAX_PER_KEY + 5):
+            link._on_sample(Sample(key(2), b"%d" % i))
+        link._on_sample(Sample(key(3), b"other"))
+        taken = link.take()
+        assert len(taken) == MAX_PER_KEY + 1 and link.burst == 5 and taken[-1] == (key(3), b"other")
+        link._on_sample(Sample(key(2), b"next tick"))
+        assert link.take() == [(key(2), b"next tick")] and link.burst == 5
     finally:
         link.close()
 
@@ -260,8 +291,10 @@ def test_a_hostile_peer_cannot_steer_a_car_and_the_check_would_catch_one_that_co
     attacker = None
     try:
         for i, car in enumerate(world.cars):
+            # Every hostile message must reach the checks to be counted by its reason: the per-key burst cap
+            # (9 of them a round land on car 2's key; two rounds in one slow tick would pass 16) is lifted here.
             cfg = world.config(car, car={"fleet": FLEET}, zenoh={"listen": [ports[i]], "connect": ports[:i]},
-                               record={"enabled": False})
+                               record={"enabled": False}, peers={"max_messages_per_key": 10**6})
             rt = Runtime(cfg).open()
             runtimes.append(rt)
             threads.append(threading.Thread(target=rt.run, daemon=True))

@@ -126,6 +126,12 @@ class PeersSection:
     """A peer heard within this is shown alive in the health view."""
     buffer_size: int = 256
     """Ring buffer of received messages between two ticks (oldest dropped and counted when full)."""
+    max_messages_per_key: int = 16
+    """Messages one key expression may deliver between two ticks (a peer sends one a tick); more are dropped in
+    the receive callback without a copy ("burst")."""
+    max_verifications_per_tick: int = 32
+    """Signature checks a tick may spend (about 0.15 ms each): beyond it a message is dropped as "flood", so a
+    flood of forged beliefs cannot take the loop's period (a fleet of N cars needs N - 1 a tick)."""
     inject_delay_s: float = 0.0
     """Emulated extra receive-path delay (mean), for lossy-link tests. 0 = off."""
     inject_delay_jitter_s: float = 0.0
@@ -403,6 +409,8 @@ def validate(cfg: CarConfig) -> CarConfig:
     _require(p.stale_after_s > 0, "peers.stale_after_s", "must be > 0")
     _require(p.alive_after_s > 0, "peers.alive_after_s", "must be > 0")
     _require(p.buffer_size >= 1, "peers.buffer_size", "must be >= 1")
+    _require(p.max_verifications_per_tick >= 1, "peers.max_verifications_per_tick", "must be >= 1")
+    _require(p.max_messages_per_key >= 1, "peers.max_messages_per_key", "must be >= 1")
     _require(p.inject_delay_s >= 0, "peers.inject_delay_s", "must be >= 0")
     _require(p.inject_delay_jitter_s >= 0, "peers.inject_delay_jitter_s", "must be >= 0")
     _require(0.0 <= p.inject_loss <= 1.0, "peers.inject_loss", "must be in [0, 1]")

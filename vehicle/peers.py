@@ -6,7 +6,8 @@
 - `PeerTable` is pure: `accept` validates one message and counts drops per reason; `health` is the
   per-peer view. In order: the key (ASCII decimal id within the roster's range), our own key (ignored),
   the payload (`shared.belief.decode`), unsigned, signer not in the roster, signer not the key's car,
-  payload car id not the key's car, bad signature, then on the signed values: stale or future stamp
+  payload car id not the key's car, over this tick's budget of signature checks ("flood"), bad signature,
+  then on the signed values: stale or future stamp
   (freshness window), replayed (per signer: boot epoch + sequence number; a new epoch with a later stamp
   is a restarted car), other path. Nothing is stored before the signature has been verified, so a forger
   cannot poison the replay state. Nothing raises out of it: an exception is counted ("error") and
@@ -36,8 +37,12 @@ from marlcc.shared import estimation, topics
 from marlcc.vehicle.keys import Roster
 
 log = logging.getLogger("marlcc.vehicle.peers")
-DROP_REASONS = ("bad_key", "malformed", "unsigned", "unknown_key", "wrong_key", "forged", "bad_signature", "stale",
-                "future", "replayed", "other_path", "overflow", "oversize", "injected_loss", "error")
+DROP_REASONS = ("bad_key", "malformed", "unsigned", "unknown_key", "wrong_key", "forged", "flood", "bad_signature",
+                "stale", "future", "replayed", "other_path", "overflow", "oversize", "burst", "injected_loss", "error")
+MAX_PER_KEY = 16
+"""Default of config peers.max_messages_per_key: messages one key expression may deliver between two takes (a
+peer sends one a tick); more are dropped in the callback without a copy ("burst"), so a flood on a few keys cannot
+fill the ring and cost a decode each."""
 MAX_MESSAGE_BYTES = 65536
 """The receive callback drops a bigger sample without copying it (a belief is 182 bytes, a status a few kB).
 Zenoh's own transport.link.rx.max_message_size did not stop a 1 MB put on loopback (eclipse-zenoh 1.10)."""
@@ -84,13 +89,16 @@ class PeerTable:
     own_id None (the fleet monitor) ignores no key; path_id None accepts every path."""
 
     def __init__(self, fleet: str, own_id: int | None, path_id: int | None, stale_after_s: float,
-                 alive_after_s: float, roster: Roster) -> None:
+                 alive_after_s: float, roster: Roster, max_verifications_per_tick: int | None = None) -> None:
         self.fleet = fleet
         self.own_id = own_id
         self.path_id = path_id
         self.stale_after_s = stale_after_s
         self.alive_after_s = alive_after_s
         self.roster = roster
+        self.max_verifications = max_verifications_per_tick
+        """Signature checks allowed between two `new_tick` calls (None: no limit, the fleet monitor)."""
+        self._verifications = 0
         self.peers: dict[int, PeerState] = {}
         self.drops: dict[str, int] = dict.fromkeys(DROP_REASONS, 0)
         self.errors = ErrorLog()
@@ -104,10 +112,14 @@ class PeerTable:
 
     def count_link_drops(self, link: PeerLink) -> None:
         """Take over what the link's callback dropped (ring overflow, oversize samples) since the last call."""
-        for reason in ("overflow", "oversize"):
+        for reason in ("overflow", "oversize", "burst"):
             new = getattr(link, reason) - self.drops[reason]
             if new > 0:
                 self.drop(reason, new)
+
+    def new_tick(self) -> None:
+        """A new control period: the signature-check budget starts again."""
+        self._verifications = 0
 
     def ingest(self, key: str, payload: bytes, now_s: float) -> str | None:
         """Validate one message received at wall time now_s; None if accepted, else the drop reason."""
@@ -139,6 +151,9 @@ class PeerTable:
             return self.drop("wrong_key")  # a fleet member's key on another car's key expression
         if msg.car_id != key_id:
             return self.drop("forged")
+        if self.max_verifications is not None and self._verifications >= self.max_verifications:
+            return self.drop("flood")  # this tick's budget of signature checks is spent
+        self._verifications += 1
         if not self.roster.verify(msg):
             return self.drop("bad_signature")
         # From here on the epoch, sequence number and stamp are the signer's own.
@@ -307,7 +322,7 @@ class PeerLink:
 
     def __init__(self, fleet: str, car_id: int, listen: list[str], connect: list[str], multicast: bool = False,
                  buffer_size: int = 256, errors: ErrorLog | None = None,
-                 transport: TransportSecurity | None = None) -> None:
+                 transport: TransportSecurity | None = None, max_per_key: int = MAX_PER_KEY) -> None:
         import zenoh
 
         self.fleet = fleet
@@ -316,6 +331,10 @@ class PeerLink:
         self.overflow = 0
         self.oversize = 0
         """Samples bigger than MAX_MESSAGE_BYTES, dropped in the callback."""
+        self.burst = 0
+        """Samples beyond MAX_PER_KEY on one key since the last take, dropped in the callback."""
+        self._per_key: dict[str, int] = {}
+        self._max_per_key = max_per_key
         self.errors = errors or ErrorLog()
         self.session = zenoh.open(zenoh_config(listen, connect, multicast, transport))
         self._belief_pub = self.session.declare_publisher(topics.BELIEF.key(fleet, car_id))
@@ -327,7 +346,13 @@ class PeerLink:
             if len(sample.payload) > MAX_MESSAGE_BYTES:
                 self.oversize += 1
                 return
-            item = (str(sample.key_expr), sample.payload.to_bytes())
+            key = str(sample.key_expr)
+            seen = self._per_key.get(key, 0)
+            if seen >= self._max_per_key or (not seen and len(self._per_key) >= self._ring.maxlen):
+                self.burst += 1
+                return
+            self._per_key[key] = seen + 1
+            item = (key, sample.payload.to_bytes())
             if len(self._ring) == self._ring.maxlen:
                 self.overflow += 1
             self._ring.append(item)
@@ -337,6 +362,7 @@ class PeerLink:
     def take(self) -> list[tuple[str, bytes]]:
         """Everything received since the last call (`overflow` counts what the full ring pushed out)."""
         out = []
+        self._per_key = {}
         while self._ring:
             out.append(self._ring.popleft())
         return out

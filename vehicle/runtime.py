@@ -186,7 +186,7 @@ class Runtime:
         p = cfg.peers
         self.security = load_security(cfg)
         self.table = PeerTable(cfg.car.fleet, cfg.car.id, cfg.car.path_id, p.stale_after_s, p.alive_after_s,
-                               self.security.roster)
+                               self.security.roster, p.max_verifications_per_tick)
         self.emulator = LinkEmulator(p.inject_delay_s, p.inject_delay_jitter_s, p.inject_loss, p.inject_seed)
         self.link: PeerLink | None = None
         self.health = InputHealth({"imu": cfg.safety.imu_stale_s, "ranges": cfg.safety.ranges_stale_s})
@@ -211,7 +211,7 @@ class Runtime:
         self.devices.start()
         transport = transport_security(cfg.zenoh, cfg.car.fleet, sorted(self.security.roster.keys))
         self.link = PeerLink(cfg.car.fleet, cfg.car.id, cfg.zenoh.listen, cfg.zenoh.connect, cfg.zenoh.multicast,
-                             cfg.peers.buffer_size, self.table.errors, transport)
+                             cfg.peers.buffer_size, self.table.errors, transport, cfg.peers.max_messages_per_key)
         if cfg.record.enabled:
             path = self._log_path or Path(cfg.record.directory) / (
                 f"car{cfg.car.id}-{datetime.now(UTC).strftime('%Y%m%dT%H%M%S')}.mcap")
@@ -272,6 +272,7 @@ class Runtime:
         if lost:
             self.table.drop("injected_loss", lost)
         self.table.count_link_drops(self.link)
+        self.table.new_tick()
         for key, payload in released:
             self.table.ingest(key, payload, t.wall_s)
         self._status(t)

@@ -51,11 +51,15 @@ def test_the_range_brake_needs_no_belief_and_beliefs_only_add_caution():
     assert out.state == "ttc_brake"
     # Nothing near: no brake; an obstacle at 0.5 m standing still caps the speed at what stops in time.
     assert moving_guard().apply(0.8, 0.0, healthy(), 0.05).state == "ok"
-    out = moving_guard(0.6).apply(0.8, 0.0, healthy(range_obstacle_m=0.3, range_closing_mps=0.0), 0.05)
-    room = 0.3 - LIM.min_gap_m
+    out = moving_guard(0.6).apply(0.8, 0.0, healthy(range_obstacle_m=0.4, range_closing_mps=0.0), 0.05)
+    room = 0.4 - LIM.min_gap_m - LIM.standstill_margin_m
     a, t = LIM.stop_decel_mps2, LIM.stop_reaction_s
     assert out.state == "ok" and out.speed_mps == pytest.approx(a * (math.sqrt(t * t + 2 * room / a) - t))
     assert out.speed_mps * t + out.speed_mps**2 / (2 * a) == pytest.approx(room)
+    # Standing behind it within min_gap + standstill margin: the car does not inch forward.
+    near = LIM.min_gap_m + 0.8 * LIM.standstill_margin_m
+    out = moving_guard(0.0).apply(0.5, 0.0, healthy(range_obstacle_m=near, range_closing_mps=0.0), 0.05)
+    assert out.state == "ok" and out.speed_mps == 0.0
 
 
 def test_a_dead_front_beam_crawls_then_stops_the_car():

@@ -216,6 +216,8 @@ class SafetySection:
     """A device delivering more bytes per second than this multiple of what its baud rate can carry is unhealthy."""
     max_error_fraction: float = 0.3
     """A device whose checksum errors are more than this fraction of its frames (over the window) is unhealthy."""
+    standstill_margin_m: float = 0.1
+    """The speed cap lets the car drive up to no closer than min_gap_m plus this to what is ahead."""
     stop_reaction_s: float = 0.15
     """Reaction time (range period + actuator lag) allowed for when capping the speed to stop within the gap."""
     front_stuck_samples: int = 20

@@ -127,13 +127,14 @@ class SafetyGuard:
         return None
 
     def stopping_speed(self, g: GuardInputs) -> float:
-        """The fastest speed that, after `stop_reaction_s` and braking at stop_decel_mps2, stops short of
-        min_gap_m before the nearer of the two gaps (below CREEP_MPS: 0, so a car does not inch forward)."""
+        """The fastest speed that, after `stop_reaction_s` and braking at stop_decel_mps2, stops
+        `standstill_margin_m` short of min_gap_m before the nearer of the two gaps (below CREEP_MPS: 0), so a
+        car does not inch up to what is ahead until the brake fires (a beam does not see a corner)."""
         gaps = [x for x in (g.range_obstacle_m, g.ahead_gap_m) if x is not None]
         if not gaps:
             return math.inf
         lim = self.limits
-        room = max(min(gaps) - lim.min_gap_m, 0.0)
+        room = max(min(gaps) - lim.min_gap_m - lim.standstill_margin_m, 0.0)
         a, t = lim.stop_decel_mps2, lim.stop_reaction_s
         v = a * (math.sqrt(t * t + 2.0 * room / a) - t)
         return v if v >= CREEP_MPS else 0.0

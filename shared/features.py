@@ -85,6 +85,15 @@ def barrier_accel_limit(gap_m: Any, closing_speed_mps: Any, speed_mps: Any, ahea
     return xp.where(ahead_present > 0.5, bound, 0.0 * bound + free_mps2)
 
 
+def lateral_barrier_bounds(d: Any, d_dot: Any, d_max_m: float, headway_s: float, rate_per_s: float
+                           ) -> tuple[Any, Any]:
+    """(lowest, highest) lateral acceleration d'' that keeps both lane barriers h = d_max -+ d - T d' >= 0
+    forward invariant (dh/dt >= -rate h, as `barrier_accel_limit` along the track)."""
+    upper = (rate_per_s * (d_max_m - d - headway_s * d_dot) - d_dot) / headway_s
+    lower = -(rate_per_s * (d_max_m + d + headway_s * d_dot) + d_dot) / headway_s
+    return lower, upper
+
+
 def cruise_accel(speed_mps: Any, target_speed_mps: Any, gain_per_s: float = 1.0) -> Any:
     """Speed tracking without a car ahead: a = k (v_target - v)."""
     return gain_per_s * (target_speed_mps - speed_mps)

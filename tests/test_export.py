@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import math
 
 import numpy as np
 import onnx
@@ -156,3 +157,25 @@ def test_the_barrier_is_one_function_on_numpy_and_torch():
     h = gap - 0.15 - 0.3 * speed
     assert np.allclose((-closing - 0.3 * a)[present > 0.5], (-2.0 * h)[present > 0.5])
     assert np.all(a[present < 0.5] >= 1e3 - 1e-9)
+
+
+def test_the_lateral_barrier_keeps_the_car_in_its_lane():
+    """Near the left wall the layer refuses a push further left (the assist's share counted) and allows a
+    push back; in the middle of the lane at rest it leaves moderate actions alone."""
+    from marlcc.trainer.algos.ppo import SafetyLayer
+
+    layer = SafetyLayer(0.15, 0.3, 2.0, 3.0, 0.5, 1.0, lateral_scale_mps2=1.5, lane_limit_m=0.17,
+                        ref_offset_m=0.13, assist=1.0)
+    drifting = _observation(0.9, 0.0, 4.5, 0.0)
+    drifting[LAYOUT.index("own_lateral_offset")] = 0.16 / 0.3
+    drifting[LAYOUT.index("own_heading_error")] = 0.3 / 0.5  # heading towards the wall at 0.9 m/s
+    centred = _observation(0.9, 0.0, 4.5, 0.0)
+    out = layer(torch.stack([drifting, drifting, centred]), torch.tensor([[0.0, 1.0], [0.0, -1.0], [0.0, 0.3]]))
+    from marlcc.shared import features
+
+    d, d_dot = 0.16, 0.9 * math.sin(0.3)
+    total = 1.5 * out[0, 1] + features.lane_keeping_accel(d, d_dot)  # what the car applies: policy + assist
+    _, upper = features.lateral_barrier_bounds(d, d_dot, 0.17, 0.3, 2.0)
+    assert total <= upper + 1e-5 and upper < 0.0  # a full push left ends as the barrier's push right
+    assert -1.0 < out[1, 1] < 0.0  # a push back is allowed, short of overshooting into the other wall
+    assert out[2, 1] == pytest.approx(0.3)

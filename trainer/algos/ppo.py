@@ -130,6 +130,8 @@ class Args:
     """time headway T of the safety layer's barrier (J_safe's minimum headway; CACC keeps 0.6 s)"""
     safety_rate_per_s: float = 2.0
     """how fast the barrier may be approached (its class-K gain, 1/s)"""
+    safety_lane_margin_m: float = 0.03
+    """the lateral barrier keeps the car's side this far inside the wall"""
     shapley_method: str = "auto"
     """auto, exact, mc or factorised (marlcc only)"""
     shapley_samples: int = 16
@@ -207,9 +209,12 @@ def make_safety_layer(args: Args, env: VecEnv) -> SafetyLayer | None:
     scenario = getattr(env, "scenario", None)
     if not args.safety_layer or scenario is None or env.obs_dim != LAYOUT.size or args.no_dgc:
         return None
-    ctrl = env.ctrl
+    ctrl, car = env.ctrl, scenario.vehicle
+    lane_limit = min(r.lane_width_m for r in scenario.routes) / 2 - car.width_m / 2 - args.safety_lane_margin_m
+    assist = 1.0 if getattr(getattr(env, "config", None), "lane_keeping_assist", True) else 0.0
     return SafetyLayer(0.5 * scenario.standstill_m, args.safety_headway_s, args.safety_rate_per_s,
-                       float(env.action_scale[0]), ctrl.stop_margin_m, ctrl.clearance_s)
+                       float(env.action_scale[0]), ctrl.stop_margin_m, ctrl.clearance_s, float(env.action_scale[1]),
+                       max(lane_limit, 0.0), car.ref_offset_m, assist)
 
 
 def make_env(args: Args) -> VecEnv:
@@ -272,22 +277,28 @@ def mlp(inputs: int, outputs: int, out_std: float, hidden: tuple[int, ...] = (25
 
 
 class SafetyLayer(nn.Module):
-    """A fixed (not learned) layer between the actor's output and the car: the along-track action is capped by
-    `shared.features.barrier_accel_limit`, a control barrier on the time headway to what is ahead, computed from
-    the policy's own observation. What is ahead is the car ahead or, where the first-come-first-served rule says
-    the car must yield at the next crossing, its stop point (`controllers.fcfs_terms`, the rule the classical
-    baseline uses). The layer never accelerates: it only lowers the network's along-track action. It is part of
-    the policy: the simulator applies it in training and the exported model contains it, so the car runs what was
-    trained."""
+    """A fixed (not learned) layer between the actor's output and the car, from the policy's own observation:
 
-    PARAMS = ("margin_m", "headway_s", "rate_per_s", "accel_scale_mps2", "stop_margin_m", "clearance_s")
+    * along the track, the action is capped by `shared.features.barrier_accel_limit`, a control barrier on the
+      time headway to what is ahead: the car ahead or, where the first-come-first-served rule says the car must
+      yield at the next crossing, its stop point (`controllers.leader_terms`, the rule the classical baseline
+      uses). It never accelerates: it only lowers the network's along-track action;
+    * across it, the lateral action plus the lane-keeping assist is kept inside the lane barriers
+      (`shared.features.lateral_barrier_bounds`).
+
+    It is part of the policy: the simulator applies it in training and the exported model contains it, so the
+    car runs what was trained."""
+
+    PARAMS = ("margin_m", "headway_s", "rate_per_s", "accel_scale_mps2", "stop_margin_m", "clearance_s",
+              "lateral_scale_mps2", "lane_limit_m", "ref_offset_m", "assist")
 
     def __init__(self, margin_m: float, headway_s: float, rate_per_s: float, accel_scale_mps2: float,
-                 stop_margin_m: float, clearance_s: float) -> None:
+                 stop_margin_m: float, clearance_s: float, lateral_scale_mps2: float = 1.0, lane_limit_m: float = 0.0,
+                 ref_offset_m: float = 0.0, assist: float = 1.0) -> None:
         super().__init__()
-        self.values = dict(zip(self.PARAMS, (float(margin_m), float(headway_s), float(rate_per_s),
-                                             float(accel_scale_mps2), float(stop_margin_m), float(clearance_s)),
-                               strict=True))
+        values = (margin_m, headway_s, rate_per_s, accel_scale_mps2, stop_margin_m, clearance_s, lateral_scale_mps2,
+                  lane_limit_m, ref_offset_m, assist)
+        self.values = dict(zip(self.PARAMS, (float(x) for x in values), strict=True))
         self.register_buffer("params", torch.tensor([self.values[k] for k in self.PARAMS]))
         self.crossing = ControllerConfig(standstill_m=margin_m, stop_margin_m=stop_margin_m, clearance_s=clearance_s)
 
@@ -302,9 +313,23 @@ class SafetyLayer(nn.Module):
                                              v["rate_per_s"])
         return bound / v["accel_scale_mps2"]
 
+    def lateral_limits(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """([...], [...]) the lateral action's bounds in [-1, 1] units (the assist's share taken out)."""
+        v = self.values
+        d, e_psi = controllers.decode(obs, "own_lateral_offset"), controllers.decode(obs, "own_heading_error")
+        speed, yaw_rate = controllers.decode(obs, "own_speed"), controllers.decode(obs, "own_yaw_rate")
+        d_dot = features.lateral_rate(e_psi, speed, yaw_rate, v["ref_offset_m"])
+        lo, hi = features.lateral_barrier_bounds(d, d_dot, v["lane_limit_m"], v["headway_s"], v["rate_per_s"])
+        assist = v["assist"] * features.lane_keeping_accel(d, d_dot)
+        return (lo - assist) / v["lateral_scale_mps2"], (hi - assist) / v["lateral_scale_mps2"]
+
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         along = torch.minimum(action[..., 0], self.limit(obs)).clamp(-1.0, 1.0)
-        return torch.cat([along.unsqueeze(-1), action[..., 1:]], dim=-1)
+        if self.values["lane_limit_m"] <= 0.0:
+            return torch.cat([along.unsqueeze(-1), action[..., 1:]], dim=-1)
+        lo, hi = self.lateral_limits(obs)
+        lateral = torch.minimum(torch.maximum(action[..., 1], lo), hi).clamp(-1.0, 1.0)
+        return torch.stack([along, lateral], dim=-1)
 
 
 class Actor(nn.Module):

@@ -132,6 +132,10 @@ class Args:
     """how fast the barrier may be approached (its class-K gain, 1/s)"""
     safety_lane_margin_m: float = 0.03
     """the lateral barrier keeps the car's side this far inside the wall"""
+    action_smoothing: float = 0.8
+    """the safety layer first low-passes the along-track action: this share of the last applied one is kept
+    (0.8 at 20 Hz: a 0.22 s time constant; the barrier after it still brakes at once). The policy's mean reacts
+    to belief noise, and the reward charges the jerk"""
     shapley_method: str = "auto"
     """auto, exact, mc or factorised (marlcc only)"""
     shapley_samples: int = 16
@@ -214,7 +218,7 @@ def make_safety_layer(args: Args, env: VecEnv) -> SafetyLayer | None:
     assist = 1.0 if getattr(getattr(env, "config", None), "lane_keeping_assist", True) else 0.0
     return SafetyLayer(0.5 * scenario.standstill_m, args.safety_headway_s, args.safety_rate_per_s,
                        float(env.action_scale[0]), ctrl.stop_margin_m, ctrl.clearance_s, float(env.action_scale[1]),
-                       max(lane_limit, 0.0), car.ref_offset_m, assist)
+                       max(lane_limit, 0.0), car.ref_offset_m, assist, args.action_smoothing)
 
 
 def make_env(args: Args) -> VecEnv:
@@ -290,14 +294,14 @@ class SafetyLayer(nn.Module):
     car runs what was trained."""
 
     PARAMS = ("margin_m", "headway_s", "rate_per_s", "accel_scale_mps2", "stop_margin_m", "clearance_s",
-              "lateral_scale_mps2", "lane_limit_m", "ref_offset_m", "assist")
+              "lateral_scale_mps2", "lane_limit_m", "ref_offset_m", "assist", "smoothing")
 
     def __init__(self, margin_m: float, headway_s: float, rate_per_s: float, accel_scale_mps2: float,
                  stop_margin_m: float, clearance_s: float, lateral_scale_mps2: float = 1.0, lane_limit_m: float = 0.0,
-                 ref_offset_m: float = 0.0, assist: float = 1.0) -> None:
+                 ref_offset_m: float = 0.0, assist: float = 1.0, smoothing: float = 0.0) -> None:
         super().__init__()
         values = (margin_m, headway_s, rate_per_s, accel_scale_mps2, stop_margin_m, clearance_s, lateral_scale_mps2,
-                  lane_limit_m, ref_offset_m, assist)
+                  lane_limit_m, ref_offset_m, assist, smoothing)
         self.values = dict(zip(self.PARAMS, (float(x) for x in values), strict=True))
         self.register_buffer("params", torch.tensor([self.values[k] for k in self.PARAMS]))
         self.crossing = ControllerConfig(standstill_m=margin_m, stop_margin_m=stop_margin_m, clearance_s=clearance_s)
@@ -324,7 +328,12 @@ class SafetyLayer(nn.Module):
         return (lo - assist) / v["lateral_scale_mps2"], (hi - assist) / v["lateral_scale_mps2"]
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        along = torch.minimum(action[..., 0], self.limit(obs)).clamp(-1.0, 1.0)
+        along = action[..., 0]
+        beta = self.values["smoothing"]
+        if beta > 0.0:  # first-order filter on the along-track action: beta of the last applied one is kept
+            previous = controllers.decode(obs, "prev_accel_along") / self.values["accel_scale_mps2"]
+            along = beta * previous + (1.0 - beta) * along
+        along = torch.minimum(along, self.limit(obs)).clamp(-1.0, 1.0)
         if self.values["lane_limit_m"] <= 0.0:
             return torch.cat([along.unsqueeze(-1), action[..., 1:]], dim=-1)
         lo, hi = self.lateral_limits(obs)

@@ -144,6 +144,8 @@ class Args:
     """M, the neighbourhood size (the agent included) of the factorised method"""
     q_hidden: tuple[int, ...] = (256, 256)
     """hidden layers of the centralized action-value critic (marlcc)"""
+    q_form: str = "additive"
+    """additive (the compatible advantage sum_i g_i(s) . (a_i - mu_i)) or mlp (any interaction); `ActionCritic`"""
     q_learning_rate: float = 1e-3
     """Adam learning rate of the action-value critic"""
     q_epochs: int = 4
@@ -171,6 +173,8 @@ class Args:
         self.q_hidden = tuple(int(x) for x in self.q_hidden)
         if len(self.log_std_bounds) != 2 or self.log_std_bounds[0] >= self.log_std_bounds[1]:
             raise ValueError(f"log_std_bounds must be (low, high) with low < high, got {self.log_std_bounds}")
+        if self.q_form not in ActionCritic.FORMS:
+            raise ValueError(f"q_form {self.q_form!r}: choose one of {ActionCritic.FORMS}")
         if self.shapley_neighbourhood < 1:
             raise ValueError(f"shapley_neighbourhood must be >= 1, got {self.shapley_neighbourhood}")
         if self.algorithm not in ALGORITHMS:
@@ -394,25 +398,44 @@ class Critic(nn.Module):
 
 
 class ActionCritic(nn.Module):
-    """Centralized action-value critic of MARL-CC (training only): the team-task advantage of a joint action,
-    A(s, a) = Q(s, a) - V(s), in units of `scale`. Agents that do not learn enter with a zero action."""
+    """Centralized action-value critic of MARL-CC (training only): the team-task advantage of a joint action over
+    the policy's mean actions, A(s, a) = Q(s, a) - Q(s, mu), in units of `scale`, as a function of the deviations
+    delta = a - mu (agents that do not learn have delta = 0, so they are dummy players). Two forms:
 
-    def __init__(self, state_dim: int, num_agents: int, action_dim: int, hidden: tuple[int, ...] = (256, 256)
-                 ) -> None:
+    * `additive` (default): A = sum_i g_i(s) . delta_i, the compatible advantage of policy-gradient theory (linear
+      in the score (a - mu) / sigma^2 of a Gaussian policy). It has no state-only term to overfit, and its
+      coalition values are exact: an agent's Shapley value is its own term;
+    * `mlp`: A = f(s, delta) - f(s, 0), any interaction between the agents' deviations.
+    """
+
+    FORMS = ("additive", "mlp")
+
+    def __init__(self, state_dim: int, num_agents: int, action_dim: int, hidden: tuple[int, ...] = (256, 256),
+                 form: str = "additive") -> None:
         super().__init__()
+        if form not in self.FORMS:
+            raise ValueError(f"action critic form {form!r}: choose one of {self.FORMS}")
+        self.form, self.num_agents, self.action_dim = form, num_agents, action_dim
         self.state_norm = RunningNorm(state_dim)
         self.scale = RunningNorm(1, clip=math.inf)
         """running statistics of the advantage targets (only their spread is used)"""
-        self.net = mlp(state_dim + num_agents * action_dim, 1, out_std=0.01, hidden=tuple(hidden))
+        inputs = state_dim if form == "additive" else state_dim + num_agents * action_dim
+        outputs = num_agents * action_dim if form == "additive" else 1
+        self.net = mlp(inputs, outputs, out_std=0.01, hidden=tuple(hidden))
 
-    def forward(self, state: torch.Tensor, joint: torch.Tensor) -> torch.Tensor:
-        """state [..., S], joint actions [..., N, A] -> normalized advantage [...]."""
-        x = torch.cat([self.state_norm(state), joint.flatten(-2)], -1)
-        return self.net(x).squeeze(-1)
+    def forward(self, state: torch.Tensor, joint: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
+        """state [..., S], joint and mean actions [..., N, A] -> normalized advantage [...]."""
+        delta = joint - mean
+        s = self.state_norm(state)
+        if self.form == "additive":
+            gains = self.net(s).unflatten(-1, (self.num_agents, self.action_dim))
+            return (gains * delta).sum((-2, -1))
+        zero = self.net(torch.cat([s, torch.zeros_like(delta).flatten(-2)], -1))
+        return (self.net(torch.cat([s, delta.flatten(-2)], -1)) - zero).squeeze(-1)
 
-    def advantage(self, state: torch.Tensor, joint: torch.Tensor) -> torch.Tensor:
+    def advantage(self, state: torch.Tensor, joint: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
         """The advantage in reward units."""
-        return self(state, joint) * torch.sqrt(self.scale.var + 1e-8).float()
+        return self(state, joint, mean) * torch.sqrt(self.scale.var + 1e-8).float()
 
 
 class Agent(nn.Module):
@@ -511,8 +534,7 @@ def coalition_advantages(critic: ActionCritic, state: torch.Tensor, actions: tor
         a, mu = joint_actions(actions[sl], mask[sl]), joint_actions(means[sl], mask[sl])
         joint = torch.where(coalitions[sl].unsqueeze(-1), a.unsqueeze(1), mu.unsqueeze(1))  # [b, C, N, A]
         s = state[sl].unsqueeze(1).expand(-1, joint.shape[1], -1)
-        value = critic.advantage(s, joint)
-        out.append(value - critic.advantage(state[sl], mu).unsqueeze(1))
+        out.append(critic.advantage(s, joint, mu.unsqueeze(1).expand_as(joint)))
     return torch.cat(out)
 
 
@@ -527,7 +549,7 @@ class Learner:
         self.device = torch.device(args.device)
         self.env = env if env is not None else make_env(args)
         e = self.env
-        action_critic = (ActionCritic(e.state_dim, e.num_agents, e.action_dim, args.q_hidden)
+        action_critic = (ActionCritic(e.state_dim, e.num_agents, e.action_dim, args.q_hidden, args.q_form)
                          if self.uses_shapley else None)
         self.agent = Agent(e.obs_dim, e.state_dim, e.action_dim, args.init_log_std, self.num_heads,
                            args.log_std_bounds, action_critic, make_safety_layer(args, e)).to(self.device)
@@ -608,9 +630,10 @@ class Learner:
         T, E, N, A = rollout.actions.shape
         state = rollout.state.reshape(T * E, -1)
         joint = joint_actions(rollout.actions, rollout.mask).reshape(T * E, N, A)
+        mean = joint_actions(rollout.means, rollout.mask).reshape(T * E, N, A)
         target = task_advantage.reshape(-1)
         keep = rollout.mask.reshape(T * E, N).any(-1)
-        state, joint, target = state[keep], joint[keep], target[keep]
+        state, joint, mean, target = state[keep], joint[keep], mean[keep], target[keep]
         if target.numel() == 0:
             return {}
         critic.scale.update(target.unsqueeze(-1))
@@ -620,7 +643,7 @@ class Learner:
         mb = max(1, target.numel() // a.num_minibatches)
         for _ in range(a.q_epochs):
             for idx in torch.randperm(target.numel(), device=self.device).split(mb):
-                loss = 0.5 * ((critic(state[idx], joint[idx]) - target_n[idx]) ** 2).mean()
+                loss = 0.5 * ((critic(state[idx], joint[idx], mean[idx]) - target_n[idx]) ** 2).mean()
                 self.q_optimizer.zero_grad()
                 loss.backward()
                 nn.utils.clip_grad_norm_(critic.parameters(), a.max_grad_norm)

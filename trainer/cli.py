@@ -159,9 +159,9 @@ def build_parser() -> argparse.ArgumentParser:
 CSV_FIELDS = ("iteration", "global_step", "wall_s", "episode_return", "episodes", "episode_collisions",
               "mean_step_reward", "policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac",
               "explained_variance", "explained_variance_private", "value_clipfrac", "value_clipfrac_first",
-              "policy_std", "early_stop", "credit_explained_variance", "credit_abs_mean", "q_loss", "episode_length",
-              "frames_per_s", "rollout_s", "update_s", "credit_s", "learning_rate", "bc_loss", "eval_return",
-              "eval_collision_free")
+              "policy_std", "early_stop", "credit_explained_variance", "credit_weight", "credit_abs_mean", "q_loss",
+              "episode_length", "frames_per_s", "rollout_s", "update_s", "credit_s", "learning_rate", "bc_loss",
+              "eval_return", "eval_collision_free")
 
 
 RESUMABLE_CHANGES = ("total_env_steps", "torch_threads")

@@ -11,7 +11,7 @@ without the learners' private costs, p_i: agent i's own jerk and fuel cost, n: l
 
 | algorithm  | value streams (critic heads)      | advantage of agent i                                           |
 | ---------- | --------------------------------- | -------------------------------------------------------------- |
-| marlcc     | T_task (shared), -p_i / N (own)    | phi_i + (A_task - sum_j phi_j) / n + A_private_i               |
+| marlcc     | T_task (shared), -p_i / N (own)    | w phi_i + (A_task - w sum_j phi_j) / n + A_private_i           |
 | marlcc --no-shapley | the same                  | A_task / n + A_private_i                                       |
 | mappo      | T (shared)                        | A_team                                                         |
 | ippo       | agent i's local reward             | A_local_i                                                      |
@@ -22,8 +22,9 @@ only the agents in S taken their sampled actions and everyone else their determi
 Q-values, after SQDDPG / SHAQ). The coalitions are batched critic evaluations (exact for small N, Monte
 Carlo with K permutations, or neighbourhood-factorised). The critic is fitted to the GAE team-task
 advantages of earlier iterations before it scores this one (held out, so it cannot fit this rollout's
-noise); the part of the sampled team advantage it does not explain is split equally, so the advantages
-of the agents sum to the team's. The private costs depend on the agent's own action alone and are paid
+noise), and its credits count as far as they predict this rollout's sampled team advantages (their
+least-squares weight, in [0, 1]: an uninformative critic leaves the equal split); the rest of the sampled
+team advantage is split equally, so the advantages of the agents sum to the team's. The private costs depend on the agent's own action alone and are paid
 to it directly.
 
 Episodes are episodic: a collision ends the return (no bootstrap), the time limit bootstraps from the
@@ -662,12 +663,20 @@ class Learner:
         if not self.uses_shapley:
             return (task / n).unsqueeze(-1) + private, {}
         phi = self.shapley_credit(rollout)
-        explained = phi.sum(-1)
-        residual = task - explained
-        out = phi + (self.args.credit_residual * residual / n).unsqueeze(-1) + private
         has = mask.any(-1)
+        explained = phi.sum(-1)
         var = task[has].var()
-        stats = {"credit_explained_variance": (1.0 - residual[has].var() / var).item() if var > 0 else float("nan"),
+        ev = (1.0 - (task - explained)[has].var() / var).item() if var > 0 else float("nan")
+        # the critic scored this rollout without having seen it: trust its credits as far as they predict the
+        # sampled team advantages (the least-squares weight of the held-out prediction, within [0, 1])
+        centred = explained[has] - explained[has].mean()
+        spread = (centred * centred).mean()
+        weight = ((centred * (task[has] - task[has].mean())).mean() / spread).clamp(0.0, 1.0) if spread > 0 \
+            else torch.zeros((), device=task.device)
+        phi = weight * phi
+        residual = task - phi.sum(-1)
+        out = phi + (self.args.credit_residual * residual / n).unsqueeze(-1) + private
+        stats = {"credit_explained_variance": ev, "credit_weight": float(weight),
                  "credit_abs_mean": phi[mask].abs().mean().item()}
         stats.update(self.fit_action_critic(rollout, task))
         return out, stats

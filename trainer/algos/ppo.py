@@ -24,8 +24,8 @@ Carlo with K permutations, or neighbourhood-factorised). The critic is fitted to
 advantages of earlier iterations before it scores this one (held out, so it cannot fit this rollout's
 noise), and its credits count as far as they predict this rollout's sampled team advantages (their
 least-squares weight, in [0, 1]: an uninformative critic leaves the equal split); the rest of the sampled
-team advantage is split equally, so the advantages of the agents sum to the team's. The private costs depend on the agent's own action alone and are paid
-to it directly.
+team advantage is split equally, so the advantages of the agents sum to the team's. The private costs
+depend on the agent's own action alone and are paid to it directly.
 
 Episodes are episodic: a collision ends the return (no bootstrap), the time limit bootstraps from the
 value of the true last observation (`info["final_obs"]`). `--no-belief` and `--no-dgc` are passed to

@@ -302,3 +302,19 @@ def test_an_unplugged_maestro_changes_the_guard_state_in_the_runtime(tmp_path):
     finally:
         rt.close()
         world.close()
+
+
+def test_a_gyro_offset_makes_the_estimator_inconsistent_within_about_a_second():
+    b = brain()
+    b.estimator.reset(np.array([0.3, 0.0, 0.0, 0.8, 0.0]), np.diag([1e-4, 1e-4, 1e-4, 1e-4, 1e-4]))  # a straight
+    straight = dict(imu_accel_xy=[0.0, 0.0], imu_age_s=0.01, ranges_age_s=0.05, device_health=dict(ALL_OK))
+    for _ in range(40):  # a good gyro (bias 3 mrad/s): consistent
+        b.applied = np.array([0.8, 0.0])
+        b.estimate(0.05, Sample(imu_gyro_z=0.003, **straight))
+    assert b.guard_inputs(Sample(**straight)).estimator_consistent
+    ticks = 0
+    while b.guard_inputs(Sample(**straight)).estimator_consistent and ticks < 60:
+        b.applied = np.array([0.8, 0.0])
+        b.estimate(0.05, Sample(imu_gyro_z=0.3, **straight))  # the `wrong` fault: +0.3 rad/s
+        ticks += 1
+    assert ticks <= 25, ticks

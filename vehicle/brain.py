@@ -81,6 +81,8 @@ FORWARD_CORRIDOR_M = 0.08
 """An angled beam's obstacle counts when it lies within the car's half width plus this of the car's axis."""
 UNUSABLE = ("high_rate", "byte_rate", "errors", "stuck", "implausible")
 """Beam health states whose readings the estimator does not take (a low rate still gives good readings)."""
+YAW_RESIDUAL_TICKS = 20
+"""Ticks over which the IMU's yaw rate is held against the command's (1 s at 20 Hz)."""
 THROUGH_WALL_WINDOW = 30
 """Front readings over which seeing through walls is judged (3 s at 10 Hz; a belief that is briefly off makes a
 good beam look through a wall for a second or so); more than two thirds of them: implausible."""
@@ -102,6 +104,8 @@ class SafetyMonitor:
     range_obstacle_m: float | None = None
     range_closing_mps: float = 0.0
     inconsistent_events: int = 0
+    yaw_residuals: deque = field(default_factory=lambda: deque(maxlen=YAW_RESIDUAL_TICKS))
+    """IMU yaw rate minus the kinematic yaw rate of the applied command (v * kappa), the last second of ticks."""
 
     def front_implausible(self) -> bool:
         n = len(self.through_wall)
@@ -165,7 +169,7 @@ class CarBrain:
         if not sample.actuator_ok:
             est.inflate_speed(lim.actuator_speed_std_mps**2 * dt)
         if sample.imu_accel_xy is not None and sample.imu_gyro_z is not None:
-            mismatch = self._imu_mismatch(sample)
+            mismatch = self._imu_mismatch(sample) or self._yaw_biased(sample)
             result = est.update_imu(np.asarray(sample.imu_accel_xy), sample.imu_gyro_z, self.applied)
             mon.imu_rejects_in_row = mon.imu_rejects_in_row + 1 if result.used == 0 or mismatch else 0
             if mon.imu_rejects_in_row >= lim.imu_reject_ticks:
@@ -188,6 +192,15 @@ class CarBrain:
         accel = min(max(float(pred[0]), -p.max_accel_mps2), p.max_accel_mps2)
         return (abs(sample.imu_accel_xy[0] - accel) > lim.imu_accel_mismatch_mps2
                 or abs(sample.imu_gyro_z - float(pred[2])) > lim.imu_gyro_mismatch_radps)
+
+    def _yaw_biased(self, sample: Sample) -> bool:
+        """Over the last second the IMU's yaw rate differs on average from the kinematic yaw rate v * kappa of
+        the applied command by more than safety.imu_yaw_bias_radps: a gyro offset (or a car that does not
+        steer as told). The UKF's yaw-rate state follows the gyro, so a tick-by-tick check misses an offset."""
+        mon, lim = self.monitor, self.cfg.safety
+        mon.yaw_residuals.append(sample.imu_gyro_z - float(self.estimator.mean[3]) * float(self.applied[1]))
+        return (len(mon.yaw_residuals) == YAW_RESIDUAL_TICKS
+                and abs(sum(mon.yaw_residuals)) > lim.imu_yaw_bias_radps * YAW_RESIDUAL_TICKS)
 
     def _zero_speed(self, sample: Sample) -> bool:
         """Commanded 0 long enough for the car to have stopped, the motor writes going out, the IMU quiet."""

@@ -97,13 +97,14 @@ class Args:
     """value loss coefficient"""
     max_grad_norm: float = 0.5
     """gradient clipping norm"""
-    target_kl: float | None = 0.05
-    """stop the update of an iteration early once a minibatch's approximate KL exceeds this (None: never)"""
-    init_log_std: float = -1.2
-    """initial log standard deviation of the Gaussian policy in [-1, 1] action units (-1.2: 0.3 of the range,
-    held for noise_hold_steps). Feedback linearization makes the car's acceleration the action itself and the
-    reward charges jerk: noise redrawn every step must stay near 0.1 of the range (-2.3) or standing still is the
-    best policy; held for 10 steps, 0.3 costs the same jerk"""
+    target_kl: float | None = 0.02
+    """stop the update of an iteration early once a minibatch's approximate KL exceeds this (None: never); at 0.05
+    the testbed's validation return swung by +-100 between evaluations"""
+    init_log_std: float = -2.3
+    """initial log standard deviation of the Gaussian policy in [-1, 1] action units (-2.3: 0.1 of the range, held
+    for noise_hold_steps). Feedback linearization makes the car's acceleration the action itself and the reward
+    charges jerk, so wide noise makes standing still the best policy (log-std -0.5); 0.3 held for 10 steps costs
+    no more jerk, but against the one-sided safety layer it trains a mean that is too aggressive"""
     init_log_std_lateral: float | None = -2.3
     """initial log standard deviation of the lateral action alone (None: init_log_std); the lane-keeping assist
     holds the lane, so lateral exploration mostly touches walls"""

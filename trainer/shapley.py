@@ -1,12 +1,16 @@
-"""Shapley credit: split a step's team reward among the agents by their marginal contributions.
+"""Shapley credit: split a coalition game's value among the agents by their marginal contributions.
 
-The value of a coalition S is the step's team reward had only S's members taken their actions
-(everyone else takes the default action); the simulator returns it for a batch of coalitions in
-one call (`VecEnv.coalition_values`). A method here is two pure halves:
+A method here is two pure halves, whatever the game:
 
     plan = plan_exact(E, N)                      # coalitions [E, C, N] bool
-    values = env.coalition_values(actions, plan.coalitions)   # [E, C]
+    values = game(plan.coalitions)               # [E, C]
     credit = plan.credit(values)                 # [E, N]
+
+The learner's game is the team's return: MARL-CC's centralized action-value critic scores each
+coalition with its members' sampled actions and everyone else's mean action, all coalitions in batched
+critic evaluations (`algos.ppo.coalition_advantages`). The simulator's one-step counterfactual
+(`VecEnv.coalition_values`: the step's team reward had only the coalition acted) remains for tests
+and for timing the coalition machinery (`bench/shapley_cost.py`).
 
 * exact: all 2^N coalitions; phi = values @ W with the Shapley weights W (small N).
 * Monte Carlo: K random permutations per env (antithetic pairs by default); the prefixes of a

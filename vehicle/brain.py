@@ -82,7 +82,7 @@ FORWARD_CORRIDOR_M = 0.08
 UNUSABLE = ("high_rate", "byte_rate", "errors", "stuck", "implausible")
 """Beam health states whose readings the estimator does not take (a low rate still gives good readings)."""
 YAW_RESIDUAL_TICKS = 20
-"""Ticks over which the IMU's yaw rate is held against the command's (1 s at 20 Hz)."""
+"""Ticks over which the IMU's yaw rate and along-track acceleration are held against the command's (1 s at 20 Hz)."""
 THROUGH_WALL_WINDOW = 30
 """Front readings over which seeing through walls is judged (3 s at 10 Hz; a belief that is briefly off makes a
 good beam look through a wall for a second or so); more than two thirds of them: implausible."""
@@ -106,6 +106,8 @@ class SafetyMonitor:
     inconsistent_events: int = 0
     yaw_residuals: deque = field(default_factory=lambda: deque(maxlen=YAW_RESIDUAL_TICKS))
     """IMU yaw rate minus the kinematic yaw rate of the applied command (v * kappa), the last second of ticks."""
+    accel_residuals: deque = field(default_factory=lambda: deque(maxlen=YAW_RESIDUAL_TICKS))
+    """IMU along-track acceleration minus the one the belief and the command predict, the last second of ticks."""
 
     def front_implausible(self) -> bool:
         n = len(self.through_wall)
@@ -169,7 +171,7 @@ class CarBrain:
         if not sample.actuator_ok:
             est.inflate_speed(lim.actuator_speed_std_mps**2 * dt)
         if sample.imu_accel_xy is not None and sample.imu_gyro_z is not None:
-            mismatch = self._imu_mismatch(sample) or self._yaw_biased(sample)
+            mismatch = self._imu_mismatch(sample) | self._yaw_biased(sample)
             result = est.update_imu(np.asarray(sample.imu_accel_xy), sample.imu_gyro_z, self.applied)
             mon.imu_rejects_in_row = mon.imu_rejects_in_row + 1 if result.used == 0 or mismatch else 0
             if mon.imu_rejects_in_row >= lim.imu_reject_ticks:
@@ -186,12 +188,20 @@ class CarBrain:
 
     def _imu_mismatch(self, sample: Sample) -> bool:
         """The IMU disagrees with what the belief and the command predict it reads (before the update): the
-        along-track acceleration (limited as the motor limits it) or the yaw rate, beyond the config's bounds."""
+        along-track acceleration (limited as the motor limits it) or the yaw rate, beyond the config's bounds, or
+        the acceleration on average over the last second beyond safety.imu_accel_bias_mps2. The mean catches a
+        dead motor at a start: the command asks for a few tenths of a m/s^2 that never come, under the per-tick
+        bound every tick (once the belief's speed reaches the command an IMU reading 0 agrees with it)."""
         lim, p = self.cfg.safety, self.params
         pred = estimation.hx_imu(self.estimator.mean, self.applied, p)
         accel = min(max(float(pred[0]), -p.max_accel_mps2), p.max_accel_mps2)
+        residuals = self.monitor.accel_residuals
+        residuals.append(sample.imu_accel_xy[0] - accel)
+        accel_biased = (len(residuals) == YAW_RESIDUAL_TICKS
+                        and abs(sum(residuals)) > lim.imu_accel_bias_mps2 * YAW_RESIDUAL_TICKS)
         return (abs(sample.imu_accel_xy[0] - accel) > lim.imu_accel_mismatch_mps2
-                or abs(sample.imu_gyro_z - float(pred[2])) > lim.imu_gyro_mismatch_radps)
+                or abs(sample.imu_gyro_z - float(pred[2])) > lim.imu_gyro_mismatch_radps
+                or accel_biased)
 
     def _yaw_biased(self, sample: Sample) -> bool:
         """Over the last second the IMU's yaw rate differs on average from the kinematic yaw rate v * kappa of

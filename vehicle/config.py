@@ -249,6 +249,8 @@ class SafetySection:
     """IMU yaw rate this far from the belief's counts as rejected."""
     imu_yaw_bias_radps: float = 0.15
     """IMU yaw rate whose mean over 1 s differs from the command's kinematic yaw rate by more counts as rejected."""
+    imu_accel_bias_mps2: float = 0.3
+    """IMU along-track acceleration whose mean over 1 s differs from the predicted one by more counts as rejected."""
     inconsistent_hold_s: float = 2.0
     """The estimator_inconsistent stop holds this long after the IMU agrees again."""
     zero_speed_after_s: float = 1.0

@@ -1,19 +1,12 @@
 import numpy as np
 import pytest
-import torch
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 import marlcc.trainer  # noqa: F401
 from marlcc.trainer.sim.env import SimConfig
 from marlcc.trainer.sim.pettingzoo_env import FleetParallelEnv
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.mark.parametrize("agents", ["learners", "all"])

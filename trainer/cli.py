@@ -5,6 +5,7 @@
     marlcc-train evaluate --controller cacc --scenario testbed
     marlcc-train plot runs/*/progress.csv --out curves.png
     marlcc-train export --checkpoint runs/testbed_marlcc_s1/checkpoint.pt --out models/testbed.onnx
+    marlcc-train baseline --library benchmarl --algorithm mappo --scenario testbed --budget 200000
 
 A run directory holds `args.json`, `progress.csv` (one row per iteration), TensorBoard events and
 `checkpoint.pt` (written every `--checkpoint-every` iterations, at the end, and on Ctrl-C/SIGTERM);
@@ -32,6 +33,7 @@ COMMANDS = {
     "evaluate": "evaluate a checkpoint, an ONNX policy or a classical controller: return, collisions, spacing, ...",
     "plot": "training curves over seeds with confidence bands (PNG)",
     "export": "write the deterministic belief-conditioned actor to ONNX with layout metadata",
+    "baseline": "train an outside library's algorithm (BenchMARL) on a scenario and export its policy",
 }
 
 
@@ -152,6 +154,10 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--checkpoint", type=pathlib.Path, required=True)
     ex.add_argument("--out", type=pathlib.Path, required=True)
     ex.add_argument("--check", type=int, default=10_000, help="observations compared onnxruntime vs torch (0: skip)")
+
+    from marlcc.trainer.ecosystem import baseline
+
+    baseline.add_options(sub.add_parser("baseline", help=COMMANDS["baseline"]))
     return parser
 
 
@@ -354,9 +360,16 @@ def cmd_export(ns: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_baseline(ns: argparse.Namespace) -> int:
+    from marlcc.trainer.ecosystem import baseline
+
+    return baseline.main(ns)
+
+
 def main(argv: list[str] | None = None) -> int:
     ns = build_parser().parse_args(argv)
-    handlers = {"train": cmd_train, "evaluate": cmd_evaluate, "plot": cmd_plot, "export": cmd_export}
+    handlers = {"train": cmd_train, "evaluate": cmd_evaluate, "plot": cmd_plot, "export": cmd_export,
+                "baseline": cmd_baseline}
     return handlers[ns.command](ns)
 
 

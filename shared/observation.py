@@ -86,6 +86,11 @@ class ObservationLayout:
         xp = ops_for(first)
         return xp.stack([values[f.name] / f.scale for f in self.features], axis=-1)
 
+    def decode(self, obs: Any, name: str) -> Any:
+        """A feature in SI units from encoded observations [..., size]."""
+        i = self.index(name)
+        return obs[..., i] * self.features[i].scale
+
     def describe(self) -> str:
         """A table of the layout, for docs and `--help`."""
         rows = [f"observation layout {self.version} ({self.size} features, hash {self.hash})"]

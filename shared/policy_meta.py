@@ -12,6 +12,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 from marlcc.shared.observation import LAYOUT, ObservationLayout
+from marlcc.shared.params import CONTROL_PARAMS_KEY, ControlParams
 
 INPUT_NAME = "obs"
 """The model's input, [batch, LAYOUT.size] float32 (observations encoded with LAYOUT)."""
@@ -37,6 +38,11 @@ OBSERVATION_SOURCE = "marlcc.observation_source"
 """What the own-state features were built from in training: "belief" (filtered) or "raw" (latest measurements)."""
 LANE_KEEPING_ASSIST = "marlcc.lane_keeping_assist"
 """"true" when training added `shared.features.lane_keeping_accel` to the policy's lateral output."""
+
+CONTROL_PARAMS = CONTROL_PARAMS_KEY
+"""JSON object: the `shared.params.ControlParams` of the training scenario (conflict zone, FCFS, spacing policy,
+lane keeping); the car refuses a model whose values differ from its `[cacc]` section, and accepts one without
+the key (exported before it existed) with a warning."""
 
 TRAINING = "marlcc.training"
 """Optional JSON object: how the policy was trained (algorithm, credit method, seed, frames, iterations,
@@ -95,9 +101,12 @@ def check_metadata(meta: Mapping[str, str], layout: ObservationLayout = LAYOUT) 
 
 def make_metadata(scenario: str, algorithm: str, action_scale: list[float] | tuple[float, ...], commit: str,
                   interface: PolicyInterface = VEHICLE_INTERFACE, layout: ObservationLayout = LAYOUT,
-                  training: Mapping[str, object] | None = None) -> dict[str, str]:
+                  training: Mapping[str, object] | None = None, control: ControlParams | None = None
+                  ) -> dict[str, str]:
     """The `metadata_props` of an exported policy (`marlcc-train export` and hand-made test models alike)."""
     extra = {TRAINING: json.dumps(dict(training), sort_keys=True)} if training is not None else {}
+    if control is not None:
+        extra[CONTROL_PARAMS] = control.to_json()
     return {
         **extra,
         LAYOUT_VERSION: layout.version,

@@ -16,6 +16,20 @@ def _np_where_safe_div(num: Any, den: Any, eps: float) -> Any:
     return num / np.where(np.abs(den) < eps, np.where(den < 0, -eps, eps), den)
 
 
+def _np_take(x: Any, idx: Any) -> Any:
+    return np.take_along_axis(x, idx, axis=-1)
+
+
+def _np_min_index(x: Any) -> tuple[Any, Any]:
+    idx = np.argmin(x, axis=-1)
+    return np.take_along_axis(x, idx[..., None], axis=-1)[..., 0], idx
+
+
+def _np_smallest_k(x: Any, k: int) -> tuple[Any, Any]:
+    idx = np.argsort(x, axis=-1, kind="stable")[..., :k]
+    return np.take_along_axis(x, idx, axis=-1), idx
+
+
 NUMPY = SimpleNamespace(
     name="numpy",
     sin=np.sin,
@@ -40,7 +54,16 @@ NUMPY = SimpleNamespace(
     safe_div=_np_where_safe_div,
     amin=lambda x, axis=-1: np.min(x, axis=axis),
     amax=lambda x, axis=-1: np.max(x, axis=axis),
+    full_like=np.full_like,
+    remainder=np.remainder,
+    to_float=lambda x: np.asarray(x, dtype=np.float64),
+    take=_np_take,
+    min_index=_np_min_index,
+    smallest_k=_np_smallest_k,
 )
+"""Beyond numpy's names: `take(x, idx)` gathers along the last axis (idx of x's rank), `min_index(x)` is
+(min, argmin) over the last axis, `smallest_k(x, k)` the k smallest (ascending) and their indices,
+`to_float(mask)` a 0/1 float array."""
 
 _REGISTRY: list[tuple[type, SimpleNamespace]] = []
 

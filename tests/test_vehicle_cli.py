@@ -1,5 +1,6 @@
 """`marlcc-vehicle` as a process: config errors, --check, SIGTERM, replay of its log, probe, policy refusal."""
 
+import dataclasses
 import json
 import signal
 import subprocess
@@ -125,7 +126,7 @@ def test_replay_reports_a_changed_controller(tmp_path, monkeypatch):
 
     def changed(data):
         cfg = original(data)
-        cfg.cacc.cruise_gain *= 2.0
+        cfg.cacc = dataclasses.replace(cfg.cacc, cruise_gain_per_s=2.0 * cfg.cacc.cruise_gain_per_s)
         return cfg
 
     monkeypatch.setattr(replay_module, "from_dict", changed)

@@ -35,17 +35,17 @@ def test_feedback_linearization_reproduces_the_virtual_control(nu):
 
 def test_cacc_cruises_to_target_and_keeps_the_time_gap():
     z = np.array([0.0, 0.0, 0.0, 0.5, 0.0])
-    assert control.cacc_virtual(z, NOTHING_AHEAD, FREE, 0.8, P, C)[0] == pytest.approx(C.cruise_gain * 0.3)
+    assert control.cacc_virtual(z, NOTHING_AHEAD, FREE, 0.8, P, C)[0] == pytest.approx(C.cruise_gain_per_s * 0.3)
     z = np.array([0.0, 0.0, 0.0, 0.8, 0.0])
-    desired = C.standstill_m + C.headway_s * 0.8
+    desired = C.standstill_m + C.time_headway_s * 0.8
     at_gap = Ahead(True, desired, 0.0, 2, 5.0, 1e-3, 0.8, 0.0)
     assert control.cacc_virtual(z, at_gap, FREE, 0.8, P, C)[0] == pytest.approx(0.0)
     too_close = Ahead(True, desired - 0.2, 0.1, 2, 5.0, 1e-3, 0.7, -0.5)
     a = control.cacc_virtual(z, too_close, FREE, 0.8, P, C)[0]
-    assert a == pytest.approx(-C.gap_gain * 0.2 - C.speed_gain * 0.1 + C.feedforward * -0.5)
+    assert a == pytest.approx(-C.kp * 0.2 - C.kd * 0.1 + C.kff * -0.5)
     # The law is the trainer's: shared.features.cacc_accel with the same gains.
-    assert a == pytest.approx(float(shared_features.cacc_accel(desired - 0.2, 0.8, 0.1, C.standstill_m, C.headway_s,
-                                                               C.gap_gain, C.speed_gain)))
+    assert a == pytest.approx(float(shared_features.cacc_accel(desired - 0.2, 0.8, 0.1, C.standstill_m,
+                                                               C.time_headway_s, C.kp, C.kd)))
 
 
 def test_lane_keeping_pushes_back_to_the_centre():

@@ -2,7 +2,8 @@
 
 The file is self-contained (weights inside, no `.data` side file) and carries the metadata of
 `shared.policy_meta` (observation layout version and hash, scenario, algorithm, action scale,
-source commit, and the interface: action space, observation source, lane-keeping assist). The running
+source commit, the interface: action space, observation source, lane-keeping assist, and the scenario's
+control parameters `shared.params.ControlParams`). The running
 observation normalization is part of the actor, so it is exported too.
 """
 
@@ -19,6 +20,7 @@ from torch import nn
 
 from marlcc.shared import policy_meta
 from marlcc.shared.observation import LAYOUT
+from marlcc.trainer.scenarios import registry
 
 OPSET = 18
 
@@ -49,7 +51,9 @@ def source_commit(repo: pathlib.Path | None = None) -> str:
 def metadata(scenario: str, algorithm: str, action_scale: Sequence[float], commit: str,
              interface: policy_meta.PolicyInterface = policy_meta.VEHICLE_INTERFACE,
              training: Mapping[str, object] | None = None) -> dict[str, str]:
-    return policy_meta.make_metadata(scenario, algorithm, list(action_scale), commit, interface, training=training)
+    """The model's metadata, with the scenario's control parameters (`Scenario.control_params`)."""
+    return policy_meta.make_metadata(scenario, algorithm, list(action_scale), commit, interface, training=training,
+                                     control=registry.make(scenario).control_params())
 
 
 def export_actor(actor: nn.Module, path: str | pathlib.Path, scenario: str, algorithm: str,

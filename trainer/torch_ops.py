@@ -53,6 +53,12 @@ TORCH = SimpleNamespace(
     safe_div=_safe_div,
     amin=lambda x, axis=-1: torch.amin(x, dim=axis),
     amax=lambda x, axis=-1: torch.amax(x, dim=axis),
+    full_like=torch.full_like,
+    remainder=torch.remainder,
+    to_float=lambda x: x.float() if x.dtype == torch.bool else x,
+    take=lambda x, idx: x.gather(-1, idx),
+    min_index=lambda x: tuple(x.min(dim=-1)),
+    smallest_k=lambda x, k: tuple(torch.topk(x, k, dim=-1, largest=False)),
 )
 
 xp.register(torch.Tensor, TORCH)

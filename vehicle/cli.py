@@ -115,7 +115,7 @@ def check(cfg) -> int:
         print(f"security: FAILED: {exc}")
     if cfg.policy.controller == "policy":
         try:
-            policy = OnnxPolicy(cfg.policy.path, cfg.policy.lane_keeping_assist)
+            policy = OnnxPolicy(cfg.policy.path, cfg.policy.lane_keeping_assist, cfg.cacc)
             print(f"policy: ok ({cfg.policy.path}, action scale {policy.action_scale.tolist()})")
         except PolicyError as exc:
             ok = False

@@ -18,6 +18,7 @@ from typing import Any
 
 from marlcc.shared import sensors, track
 from marlcc.shared.model import FULL_SIZE_CAR, TOY_CAR, VehicleParams
+from marlcc.shared.params import ControlParams
 
 VEHICLE_PARAMS = {"toy": TOY_CAR, "full_size": FULL_SIZE_CAR}
 """Names `car.params` may give."""
@@ -152,34 +153,10 @@ class PolicySection:
     """Add the lane-keeping d'' to the policy's (as the trainer does by default); must match the training."""
 
 
-@dataclass
-class CaccSection:
-    """The classical controller: the trainer's CACC + FCFS baseline (trainer/sim/controllers.py), same defaults."""
-
-    headway_s: float = 0.6
-    """Constant time-headway spacing policy: desired gap = standstill_m + headway_s * v."""
-    standstill_m: float = 0.3
-    """Desired gap at rest."""
-    gap_gain: float = 0.6
-    """kp of shared.features.cacc_accel: acceleration per metre of spacing error (1/s^2)."""
-    speed_gain: float = 1.8
-    """kd of shared.features.cacc_accel: acceleration per m/s of closing speed (1/s)."""
-    feedforward: float = 0.0
-    """kff: weight of the leader's intended acceleration from its message (0 = the trainer's baseline)."""
-    cruise_gain: float = 1.0
-    """Acceleration per m/s of speed error towards the target speed (1/s)."""
-    fcfs: bool = True
-    """First-come-first-served crossing on (a car that must yield stops before the conflict point)."""
-    clearance_s: float = 1.0
-    """FCFS: two arrivals closer than this are resolved in favour of the nearer car."""
-    stop_margin_m: float = 0.5
-    """FCFS: where a yielding car aims to stop, before the conflict point."""
-    zone_m: float = 0.4
-    """A car within this past a conflict point still counts as at it (the trainer uses the car length)."""
-    lane_keeping_freq_radps: float = 2.5
-    """Lane keeping d'' = -w^2 d - 2 zeta w d' (shared.features.lane_keeping_accel): natural frequency w."""
-    lane_keeping_damping: float = 1.0
-    """Its damping ratio zeta."""
+CaccSection = ControlParams
+"""The classical controller's `[cacc]` section is the trainer's parameter set (`shared.params.ControlParams`:
+CACC spacing and gains, FCFS crossing, conflict zone, lane keeping) with the trainer's testbed values as
+defaults; a policy trained with other values is refused at load time (`vehicle.policy`)."""
 
 
 @dataclass
@@ -292,7 +269,7 @@ class CarConfig:
     zenoh: ZenohSection = field(default_factory=ZenohSection)
     peers: PeersSection = field(default_factory=PeersSection)
     policy: PolicySection = field(default_factory=PolicySection)
-    cacc: CaccSection = field(default_factory=CaccSection)
+    cacc: ControlParams = field(default_factory=ControlParams)
     safety: SafetySection = field(default_factory=SafetySection)
     record: RecordSection = field(default_factory=RecordSection)
     security: SecuritySection = field(default_factory=SecuritySection)
@@ -362,7 +339,10 @@ def _build(cls: type, data: dict[str, Any], prefix: str) -> Any:
             kwargs[f.name] = _typed(data[f.name], hints[f.name], key)
         elif f.default is MISSING and f.default_factory is MISSING:
             raise ConfigError(f"{key}: required")
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except ValueError as err:  # a frozen section that validates itself (shared.params.ControlParams)
+        raise ConfigError(f"{prefix}.{err}" if prefix else str(err)) from None
 
 
 def _require(ok: bool, key: str, message: str) -> None:
@@ -429,10 +409,8 @@ def validate(cfg: CarConfig) -> CarConfig:
             _require(cfg.safety.imu_frozen_samples >= 0, "safety.imu_frozen_samples", "must be >= 0 (0: off)")
         else:
             _require(getattr(cfg.safety, f.name) > 0, f"safety.{f.name}", "must be > 0")
-    for f in fields(CaccSection):
-        _require(getattr(cfg.cacc, f.name) >= 0, f"cacc.{f.name}", "must be >= 0")
-    _require(cfg.cacc.headway_s > 0 or cfg.cacc.standstill_m > 0, "cacc.headway_s",
-             "headway_s and standstill_m must not both be 0")
+    _require(cfg.cacc.max_accel_mps2 <= cfg.vehicle.max_accel_mps2, "cacc.max_accel_mps2",
+             f"must be <= the vehicle's {cfg.vehicle.max_accel_mps2} m/s^2 (car.params = {cfg.car.params!r})")
     _require(cfg.record.flush_period_s > 0, "record.flush_period_s", "must be > 0")
     return cfg
 

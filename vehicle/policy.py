@@ -1,20 +1,26 @@
 """The learned policy: an ONNX model run by onnxruntime on one thread.
 
 The model must carry the metadata `marlcc-train export` writes (`shared.policy_meta`); one made for
-another observation layout is refused at load time with a message naming both layouts. Input
+another observation layout is refused at load time with a message naming both layouts, and so is one
+trained with other control parameters than the car's `[cacc]` section (`shared.params`: conflict zone,
+FCFS crossing, spacing policy, lane keeping), naming each differing value; a model exported before that
+metadata key existed is accepted with a logged warning. Input
 `obs` [batch, LAYOUT.size] float32, output `action` [batch, 2] in [-1, 1]; times the model's
 `marlcc.action_scale` that is the virtual control (s'', d'') in m/s^2.
 """
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
 
-from marlcc.shared import policy_meta
+from marlcc.shared import params, policy_meta
 from marlcc.shared.observation import LAYOUT
+
+log = logging.getLogger("marlcc.vehicle.policy")
 
 
 class PolicyError(RuntimeError):
@@ -22,7 +28,9 @@ class PolicyError(RuntimeError):
 
 
 class OnnxPolicy:
-    def __init__(self, path: str | Path, lane_keeping_assist: bool = True) -> None:
+    def __init__(self, path: str | Path, lane_keeping_assist: bool = True,
+                 control: params.ControlParams | None = None) -> None:
+        """`control`: the car's `[cacc]` parameters, checked against the model's (None: not checked)."""
         path = Path(path)
         if not path.is_file():
             raise PolicyError(f"policy model {path}: not found")
@@ -39,8 +47,13 @@ class OnnxPolicy:
         try:
             self.action_scale = np.asarray(policy_meta.check_metadata(meta, LAYOUT), dtype=np.float64)
             policy_meta.check_deployable(meta, policy_meta.PolicyInterface(lane_keeping_assist=lane_keeping_assist))
-        except policy_meta.PolicyMetadataError as exc:
+            trained = params.check_against(meta, control) if control is not None else None
+        except (policy_meta.PolicyMetadataError, params.ControlParamsMismatch) as exc:
             raise PolicyError(f"policy model {path}: {exc}") from exc
+        if control is not None and trained is None:
+            log.warning("policy model %s carries no %s (exported before it existed): its training is assumed to "
+                        "match this car's [cacc] parameters; re-export it to have that checked", path,
+                        params.CONTROL_PARAMS_KEY)
         self.metadata = dict(meta)
         inputs = {i.name: i for i in self.session.get_inputs()}
         outputs = {o.name for o in self.session.get_outputs()}

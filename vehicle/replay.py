@@ -38,7 +38,7 @@ def replay_log(path: str | Path, policy_path: str | None = None, tolerance: floa
                 model = policy_path or cfg.policy.path
                 if not Path(model).is_file():
                     raise ReplayError(f"the log was made with the policy {model}, which is not there; pass --policy")
-                policy = OnnxPolicy(model, cfg.policy.lane_keeping_assist)
+                policy = OnnxPolicy(model, cfg.policy.lane_keeping_assist, cfg.cacc)
             brain = CarBrain(cfg, policy)
             report["car_id"], report["controller"] = cfg.car.id, cfg.policy.controller
         elif topic == "/tick":

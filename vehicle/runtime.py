@@ -179,7 +179,7 @@ class Devices:
 class Runtime:
     def __init__(self, cfg: CarConfig, log_path: str | Path | None = None) -> None:
         self.cfg = cfg
-        self.policy = (OnnxPolicy(cfg.policy.path, cfg.policy.lane_keeping_assist)
+        self.policy = (OnnxPolicy(cfg.policy.path, cfg.policy.lane_keeping_assist, cfg.cacc)
                        if cfg.policy.controller == "policy" else None)
         self.brain = CarBrain(cfg, self.policy)
         self.devices = Devices(cfg)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from marlcc.shared.model import FULL_SIZE_CAR, VehicleParams
+from marlcc.shared.params import ControlParams
 from marlcc.shared.track import Track
 
 
@@ -95,6 +96,14 @@ class Scenario(ABC):
     @abstractmethod
     def spawn(self, rng: np.random.Generator, num_envs: int) -> Spawn:
         """Placement of `num_envs` new episodes."""
+
+    def control_params(self) -> ControlParams:
+        """The classical controllers' and crossing features' parameters (`shared.params`): the scenario's spacing
+        policy and vehicle; conflict zone and FCFS stop margin half a lane width plus half a car length."""
+        clear_m = 0.5 * max(r.lane_width_m for r in self.routes) + 0.5 * self.vehicle.length_m
+        return ControlParams(standstill_m=self.standstill_m, time_headway_s=self.time_headway_s,
+                             max_accel_mps2=self.vehicle.max_accel_mps2, clearance_s=1.5, stop_margin_m=clear_m,
+                             zone_m=clear_m)
 
     def scripted_speed(self, t_s: np.ndarray) -> np.ndarray:
         """Speed profile of scripted cars at episode times t_s (default: the target speed)."""

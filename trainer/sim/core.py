@@ -18,19 +18,18 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 import torch
 
-from marlcc.shared import estimation
+from marlcc.shared import estimation, scene
 from marlcc.shared.linearization import command_from_virtual
 from marlcc.shared.model import VehicleParams, limit_command
-from marlcc.shared.track import TrackArrays, curvature_at, to_world
+from marlcc.shared.scene import BIG_M, RouteAtlas
+from marlcc.shared.track import TrackArrays
 from marlcc.trainer.scenarios.base import Scenario
 
-BIG_M = 1.0e6
 
-
-def torch_track_arrays(arrays: TrackArrays, device: torch.device) -> TrackArrays:
-    """A TrackArrays with its numpy fields as float32 tensors (shared.track functions then run on torch)."""
+def torch_track_arrays(arrays: TrackArrays, device: torch.device, dtype: torch.dtype = torch.float32) -> TrackArrays:
+    """A TrackArrays with its numpy fields as tensors (shared.track functions then run on torch)."""
     return TrackArrays(*[
-        torch.as_tensor(np.asarray(v), dtype=torch.float32, device=device) if isinstance(v, np.ndarray) else v
+        torch.as_tensor(np.asarray(v), dtype=dtype, device=device) if isinstance(v, np.ndarray) else v
         for v in arrays
     ])
 
@@ -50,13 +49,13 @@ def select_params(mask: torch.Tensor, new: VehicleParams, old: VehicleParams) ->
                             for f in fields(old)})
 
 
-class RouteMap:
-    """The routes of a scenario as one torch atlas: world poses, curvature and lane coordinates."""
+class RouteMap(RouteAtlas):
+    """The routes of a scenario as one torch atlas (`shared.scene.RouteAtlas`: world poses, curvature and lane
+    coordinates), plus the simulator's conversions to and from atlas coordinates."""
 
-    def __init__(self, scenario: Scenario, device: torch.device) -> None:
+    def __init__(self, scenario: Scenario, device: torch.device, dtype: torch.dtype = torch.float32) -> None:
         routes = scenario.routes
         self.closed = scenario.closed
-        self.lap_m = routes[0].length_m if self.closed else None
         if self.closed:
             arrays = routes[0].arrays
             offsets = [0.0]
@@ -75,12 +74,13 @@ class RouteMap:
                 total_length=float(sum(r.length_m for r in routes)),
                 closed=False,
             )
-        self.arrays = torch_track_arrays(arrays, device)
-        self.offset = torch.tensor(offsets, dtype=torch.float32, device=device)
-        self.length = torch.tensor([r.length_m for r in routes], dtype=torch.float32, device=device)
-        self.lane = torch.tensor(scenario.lane_of_route, dtype=torch.long, device=device)
-        self.lane_offset = torch.tensor(scenario.lane_offset_m, dtype=torch.float32, device=device)
-        self.half_width = torch.tensor([0.5 * r.lane_width_m for r in routes], dtype=torch.float32, device=device)
+        super().__init__(torch_track_arrays(arrays, device, dtype),
+                         torch.tensor(offsets, dtype=dtype, device=device),
+                         torch.tensor(scenario.lane_of_route, dtype=torch.long, device=device),
+                         torch.tensor(scenario.lane_offset_m, dtype=dtype, device=device),
+                         routes[0].length_m if self.closed else None)
+        self.length = torch.tensor([r.length_m for r in routes], dtype=dtype, device=device)
+        self.half_width = torch.tensor([0.5 * r.lane_width_m for r in routes], dtype=dtype, device=device)
 
     def global_z(self, z: torch.Tensor, route: torch.Tensor) -> torch.Tensor:
         """z with s moved into atlas coordinates."""
@@ -88,23 +88,6 @@ class RouteMap:
 
     def local_z(self, zg: torch.Tensor, route: torch.Tensor) -> torch.Tensor:
         return torch.cat([(zg[..., 0] - self.offset[route]).unsqueeze(-1), zg[..., 1:]], dim=-1)
-
-    def pose(self, z: torch.Tensor, route: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """World (x, y, heading) of the reference point of track-frame states z on their routes."""
-        x, y, centre_heading = to_world(self.arrays, z[..., 0] + self.offset[route], z[..., 1])
-        return x, y, centre_heading + z[..., 2]
-
-    def curvature(self, s: torch.Tensor, route: torch.Tensor) -> torch.Tensor:
-        return curvature_at(self.arrays, s + self.offset[route])
-
-    def lane_s(self, s: torch.Tensor, route: torch.Tensor) -> torch.Tensor:
-        return s + self.lane_offset[route]
-
-    def wrap_delta(self, delta: torch.Tensor) -> torch.Tensor:
-        """Along-lane differences wrapped into [0, lap) on a closed track; unchanged otherwise."""
-        if self.lap_m is None:
-            return delta
-        return torch.remainder(delta, self.lap_m)
 
 
 def advance(z: torch.Tensor, route: torch.Tensor, u: torch.Tensor, params: VehicleParams, routes: RouteMap,
@@ -161,19 +144,14 @@ def others_view(own: torch.Tensor) -> torch.Tensor:
 
 def leaders(own_lane_s: torch.Tensor, own_lane: torch.Tensor, other_lane_s: torch.Tensor,
             other_lane: torch.Tensor, valid: torch.Tensor, routes: RouteMap):
-    """Car ahead of each ego in its lane, among the others it knows of.
+    """Car ahead of each ego in its lane, among the others it knows of (`shared.scene.lane_leader`).
 
     own_* [E, N]; other_* [E, N_ego, N_other] as ego i sees car j; valid [E, N, N] (False on the diagonal).
-    Returns (index [E, N], present [E, N] bool, centre distance along the lane [E, N]).
+    Returns (index [E, N] (self where none), present [E, N] bool, centre distance along the lane [E, N]).
     """
-    n = own_lane_s.shape[-1]
-    delta = routes.wrap_delta(other_lane_s - own_lane_s.unsqueeze(-1))
-    ok = valid & (other_lane == own_lane.unsqueeze(-1)) & (delta > 0.0)
-    delta = torch.where(ok, delta, torch.full_like(delta, BIG_M))
-    dist, idx = delta.min(dim=-1)
-    present = dist < BIG_M
-    idx = torch.where(present, idx, torch.arange(n, device=idx.device).expand_as(idx))
-    return idx, present, dist
+    idx, present, dist = scene.lane_leader(own_lane_s, own_lane, other_lane_s, other_lane, valid, routes)
+    arange = torch.arange(own_lane_s.shape[-1], device=idx.device).expand_as(idx)
+    return torch.where(present, idx, arange), present, dist
 
 
 def conflict_table(scenario: Scenario, device: torch.device) -> torch.Tensor | None:
@@ -186,27 +164,14 @@ def conflict_table(scenario: Scenario, device: torch.device) -> torch.Tensor | N
 
 def conflicts(own_s: torch.Tensor, own_route: torch.Tensor, other_s: torch.Tensor, other_route: torch.Tensor,
               valid: torch.Tensor, table: torch.Tensor | None, routes: RouteMap, zone_m: float):
-    """Next conflict point of each ego and the nearest other car approaching it on the crossing branch.
+    """Next conflict point of each ego and the nearest other car approaching it (`shared.scene.next_conflict`).
 
-    Views as in `leaders`. A car still within `zone_m` past a conflict point counts as at it
-    (distance <= 0). Returns (own distance [E, N] (BIG_M: none), partner index, partner present,
-    partner distance along its route to the point).
+    Views as in `leaders`. Returns (own distance [E, N] (BIG_M: none), partner index (self where none),
+    partner present, partner distance along its route to the point).
     """
-    e, n = own_s.shape
-    arange = torch.arange(n, device=own_s.device).expand(e, n)
-    if table is None:
-        big = torch.full_like(own_s, BIG_M)
-        return big, arange, torch.zeros_like(own_s, dtype=torch.bool), big
-    c_route, c_s, c_other, c_other_s = table.long()[:, 0], table[:, 1], table.long()[:, 2], table[:, 3]
-    dist = routes.wrap_delta(c_s - own_s.unsqueeze(-1) + zone_m) - zone_m  # [E, N, C]
-    dist = torch.where((own_route.unsqueeze(-1) == c_route) & (dist >= -zone_m), dist, torch.full_like(dist, BIG_M))
-    own, which = dist.min(dim=-1)  # [E, N]
-    cross_route, cross_s = c_other[which], c_other_s[which]
-    d_other = routes.wrap_delta(cross_s.unsqueeze(-1) - other_s + zone_m) - zone_m  # [E, i, j]
-    ok = valid & (other_route == cross_route.unsqueeze(-1)) & (own < BIG_M).unsqueeze(-1) & (d_other >= -zone_m)
-    d_other = torch.where(ok, d_other, torch.full_like(d_other, BIG_M))
-    p_dist, partner = d_other.min(dim=-1)
-    present = p_dist < BIG_M
+    own, partner, present, p_dist = scene.next_conflict(own_s, own_route, other_s, other_route, valid, table,
+                                                        routes, zone_m)
+    arange = torch.arange(own_s.shape[-1], device=own_s.device).expand_as(own_s)
     return own, torch.where(present, partner, arange), present, p_dist
 
 

@@ -34,7 +34,7 @@ from marlcc.trainer.scenarios import registry
 from marlcc.trainer.scenarios.base import Scenario
 from marlcc.trainer.sim import belief_filter as bf
 from marlcc.trainer.sim import comms, observe
-from marlcc.trainer.sim.controllers import ControllerConfig, fcfs_terms
+from marlcc.trainer.sim.controllers import fcfs_terms
 from marlcc.trainer.sim.core import (
     BIG_M,
     Context,
@@ -180,16 +180,14 @@ class FleetEnv:
         self.mounts = mounts_for(sc.vehicle)
         self.walls = scenario_walls(sc)
         self.wall_index = WallIndex(sc, self.walls, self.mounts, self.device)
-        self.zone_m = 0.5 * max(r.lane_width_m for r in sc.routes) + 0.5 * sc.vehicle.length_m
+        self.ctrl = sc.control_params()
+        """The classical controllers' and crossing parameters (`shared.params`, exported with the policy)."""
+        self.zone_m = self.ctrl.zone_m
         """A car this far past a conflict point still occupies it."""
         self.consts = RewardConsts(
             dt_s=sc.dt_s, target_speed_mps=sc.target_speed_mps, standstill_m=sc.standstill_m,
             time_headway_s=sc.time_headway_s, length_m=sc.vehicle.length_m, width_m=sc.vehicle.width_m,
             jerk_scale_mps3=sc.vehicle.max_accel_mps2 / 0.5, proximity_m=2.0 * sc.vehicle.length_m)
-        clear_m = 0.5 * max(r.lane_width_m for r in sc.routes) + 0.5 * sc.vehicle.length_m
-        self.ctrl = ControllerConfig(standstill_m=sc.standstill_m, time_headway_s=sc.time_headway_s,
-                                     max_accel_mps2=sc.vehicle.max_accel_mps2, stop_margin_m=clear_m,
-                                     clearance_s=1.5)
         if cfg.dgc:
             scale = [sc.vehicle.max_accel_mps2, 0.5 * sc.vehicle.max_accel_mps2]
         else:

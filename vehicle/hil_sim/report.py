@@ -142,8 +142,8 @@ def build_report(result: FleetResult) -> dict[str, Any]:
     if t.size and n > 1:
         gap, _ = metrics.gaps_ahead(s, lap, length)
         headway = metrics.time_headway(gap, v)
-        err = metrics.spacing_error(gap, v, cacc.standstill_m, cacc.headway_s)
-        follow = metrics.following(gap, v, cacc.standstill_m, cacc.headway_s)
+        err = metrics.spacing_error(gap, v, cacc.standstill_m, cacc.time_headway_s)
+        follow = metrics.following(gap, v, cacc.standstill_m, cacc.time_headway_s)
         err_following = np.where(follow, err, np.nan)
         leader = metrics.platoon_leader(gap)
         order = metrics.platoon_order(s[0], lap, leader)
@@ -155,7 +155,7 @@ def build_report(result: FleetResult) -> dict[str, Any]:
             "crossing_zone_m": _r(zone, 3),
         })
         report["platoon"] = {
-            "spacing_policy": {"standstill_m": cacc.standstill_m, "headway_s": cacc.headway_s},
+            "spacing_policy": {"standstill_m": cacc.standstill_m, "headway_s": cacc.time_headway_s},
             "time_headway_s": {k: _r(v_) for k, v_ in metrics.summarize(headway).items()},
             "gap_m": {k: _r(v_) for k, v_ in metrics.summarize(gap).items()},
             "spacing_error_rms_m": _r(float(metrics.rms(err))),

@@ -24,8 +24,8 @@ import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from marlcc.shared import belief, topics
+from marlcc.vehicle.hil_sim.loopback import LoopbackWorld
 from marlcc.vehicle.keys import Signer
-from marlcc.vehicle.loopback import LoopbackWorld
 from marlcc.vehicle.peers import zenoh_config
 from marlcc.vehicle.runtime import Runtime
 

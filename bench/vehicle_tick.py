@@ -37,7 +37,7 @@ BASE_PORT = 27600
 
 def world_main(starts: list[float], to_parent, stop) -> None:
     """Child process: the loopback world; reports configs, then first-command times, then stops."""
-    from marlcc.vehicle.loopback import LoopbackWorld
+    from marlcc.vehicle.hil_sim.loopback import LoopbackWorld
 
     world = LoopbackWorld(starts, seed=0).start()
     to_parent.send([world.config(c).to_dict() for c in world.cars])

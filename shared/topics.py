@@ -46,9 +46,21 @@ class Topic:
         return car_id if car_id <= max_id else None
 
 
+FLEET_NAME_FORBIDDEN = "/*$?# "
+"""Characters a fleet name (the middle of every key expression) may not hold: Zenoh's separators and wildcards."""
+
+
+def fleet_name_error(fleet: str) -> str | None:
+    """Why `fleet` is not a valid fleet name, or None (the one rule: topics and the car's config)."""
+    if not fleet or any(c in fleet for c in FLEET_NAME_FORBIDDEN):
+        return f"fleet name {fleet!r} must be non-empty without / * $ ? # or spaces"
+    return None
+
+
 def _check_fleet(fleet: str) -> None:
-    if not fleet or any(c in fleet for c in "/*$?#"):
-        raise ValueError(f"fleet name {fleet!r} must be non-empty and contain none of / * $ ? #")
+    error = fleet_name_error(fleet)
+    if error:
+        raise ValueError(error)
 
 
 BELIEF = Topic(

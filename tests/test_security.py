@@ -282,7 +282,7 @@ def test_a_hostile_peer_cannot_steer_a_car_and_the_check_would_catch_one_that_co
     every drop is counted by reason, car 1 goes on following the real car 2. Then the same phantom signed with
     car 2's real key (a stolen key: what an unsigned fleet accepted from anyone) does stop car 1, so the checks
     here see a car that is steered."""
-    from marlcc.vehicle.loopback import LoopbackWorld
+    from marlcc.vehicle.hil_sim.loopback import LoopbackWorld
     from marlcc.vehicle.runtime import Runtime
 
     world = LoopbackWorld([0.5, 2.3], seed=3).start()
@@ -516,7 +516,7 @@ def test_the_hil_fleet_provisions_keys_and_with_tls_certificates_for_every_car(t
 
 @pytest.mark.timeout(90)
 def test_a_restarted_runtime_is_heard_again_under_its_new_epoch():
-    from marlcc.vehicle.loopback import LoopbackWorld
+    from marlcc.vehicle.hil_sim.loopback import LoopbackWorld
     from marlcc.vehicle.runtime import Runtime
 
     world = LoopbackWorld([0.5, 2.3], seed=4).start()

@@ -15,7 +15,7 @@ from marlcc.shared import policy_meta
 from marlcc.shared.observation import LAYOUT
 from marlcc.vehicle.config import load_config, write_config
 from marlcc.vehicle.drivers import ultrasonic
-from marlcc.vehicle.loopback import LoopbackWorld, PtyDevice
+from marlcc.vehicle.hil_sim.loopback import LoopbackWorld, PtyDevice
 from marlcc.vehicle.replay import replay_log
 
 pytestmark = pytest.mark.timeout(120)

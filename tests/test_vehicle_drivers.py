@@ -6,7 +6,7 @@ import time
 import pytest
 
 from marlcc.vehicle.drivers import imu, maestro, ultrasonic
-from marlcc.vehicle.loopback import PtyDevice
+from marlcc.vehicle.hil_sim.loopback import PtyDevice
 
 pytestmark = pytest.mark.timeout(60)
 

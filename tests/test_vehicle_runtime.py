@@ -8,7 +8,7 @@ import pytest
 import zenoh
 
 from marlcc.shared import belief, topics
-from marlcc.vehicle.loopback import LoopbackWorld
+from marlcc.vehicle.hil_sim.loopback import LoopbackWorld
 from marlcc.vehicle.peers import zenoh_config
 from marlcc.vehicle.ratekeeper import RateKeeper
 from marlcc.vehicle.recorder import Recorder, read_log

@@ -283,7 +283,7 @@ def test_estimator_inflate_and_zero_speed_update():
 
 @pytest.mark.timeout(60)
 def test_an_unplugged_maestro_changes_the_guard_state_in_the_runtime(tmp_path):
-    from marlcc.vehicle.loopback import LoopbackWorld
+    from marlcc.vehicle.hil_sim.loopback import LoopbackWorld
     from marlcc.vehicle.runtime import Runtime
 
     world = LoopbackWorld([0.5], seed=3).start()

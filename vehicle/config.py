@@ -16,9 +16,10 @@ from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
-from marlcc.shared import sensors, track
+from marlcc.shared import sensors, topics, track
 from marlcc.shared.model import FULL_SIZE_CAR, TOY_CAR, VehicleParams
 from marlcc.shared.params import ControlParams
+from marlcc.vehicle.drivers import maestro
 
 VEHICLE_PARAMS = {"toy": TOY_CAR, "full_size": FULL_SIZE_CAR}
 """Names `car.params` may give."""
@@ -80,6 +81,10 @@ class ServoCalibration:
     """Pulse change per rad (steering) or per m/s (throttle); negative flips the direction."""
     min_us: float = 1000.0
     max_us: float = 2000.0
+
+    def to_maestro(self) -> maestro.Calibration:
+        """The driver's pulse mapping (the one conversion: the runtime and the HIL world both use it)."""
+        return maestro.Calibration(self.channel, self.neutral_us, self.us_per_unit, self.min_us, self.max_us)
 
 
 @dataclass
@@ -354,8 +359,7 @@ def validate(cfg: CarConfig) -> CarConfig:
     """Range and cross-field checks; raises ConfigError naming the first bad key."""
     c = cfg.car
     _require(0 <= c.id <= 0xFFFF, "car.id", f"must be in 0..65535, got {c.id}")
-    _require(bool(c.fleet) and not any(ch in c.fleet for ch in "/*$?# "), "car.fleet",
-             f"must be non-empty without / * $ ? # or spaces, got {c.fleet!r}")
+    _require(topics.fleet_name_error(c.fleet) is None, "car.fleet", str(topics.fleet_name_error(c.fleet)))
     _require(c.track in track.TRACKS, "car.track", f"unknown map {c.track!r}; known: {', '.join(sorted(track.TRACKS))}")
     _require(0 <= c.path_id <= 0xFFFF, "car.path_id", f"must be in 0..65535, got {c.path_id}")
     _require(c.params in VEHICLE_PARAMS, "car.params", f"must be one of {', '.join(VEHICLE_PARAMS)}, got {c.params!r}")

@@ -39,10 +39,6 @@ FRONT_JUMP_M = 0.3
 STAGES = ("drivers", "ukf", "publish", "fusion", "policy", "linearization", "guard", "actuate", "record")
 
 
-def calibration(c: Any) -> maestro.Calibration:
-    return maestro.Calibration(c.channel, c.neutral_us, c.us_per_unit, c.min_us, c.max_us)
-
-
 @dataclass
 class Stopwatch:
     """Per-stage wall time of the current tick, and the tick's CPU time (profiling only, not control)."""
@@ -74,8 +70,8 @@ class Devices:
         self.imu = imu.ImuPort(d.imu, d.imu_baud, d.reconnect_s)
         self.ranges = {m: ultrasonic.UltrasonicPort(p, d.ultrasonic_baud, d.reconnect_s)
                        for m, p in d.ultrasonic.items()}
-        self.motor = maestro.MaestroPort(d.motor, calibration(cfg.calibration.steering),
-                                         calibration(cfg.calibration.throttle), d.motor_baud, d.reconnect_s)
+        self.motor = maestro.MaestroPort(d.motor, cfg.calibration.steering.to_maestro(),
+                                         cfg.calibration.throttle.to_maestro(), d.motor_baud, d.reconnect_s)
         self.latest_range: dict[str, tuple[float, float]] = {}
         """Mount -> (arrival time, range m) of its latest valid reading."""
         self.front_closing_mps = 0.0

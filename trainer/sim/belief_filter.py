@@ -127,19 +127,11 @@ def imu_model(u: torch.Tensor, params: VehicleParams) -> Callable[[torch.Tensor]
     return lambda pts: estimation.hx_imu(pts, u.unsqueeze(-2), params)
 
 
-def ray_fan(rays_per_beam: int) -> list[float]:
-    """Angular offsets of the rays across a beam's cone, as `shared.sensors.cast_ranges` casts them."""
-    if rays_per_beam == 1:
-        return [0.0]
-    return [sensors.ULTRASONIC_BEAM_HALF_ANGLE_RAD * (2.0 * i / (rays_per_beam - 1) - 1.0)
-            for i in range(rays_per_beam)]
-
-
 def _beam_rays(z_g: torch.Tensor, routes: RouteMap, mounts, rays_per_beam: int):
     """Ray origins and directions [..., B, R] from track-frame states in atlas coordinates."""
     x, y, heading = estimation.world_pose(z_g, routes.arrays)
     ox, oy, ang = sensors.beam_origins(x, y, heading, mounts)
-    a = ang.unsqueeze(-1) + torch.tensor(ray_fan(rays_per_beam), device=z_g.device)
+    a = ang.unsqueeze(-1) + torch.tensor(sensors.ray_offsets(rays_per_beam), device=z_g.device)
     return ox.unsqueeze(-1), oy.unsqueeze(-1), torch.cos(a), torch.sin(a)
 
 
@@ -168,7 +160,7 @@ def associated_ranges(pts_g: torch.Tensor, arrays, seg: tuple[torch.Tensor, ...]
     """Ranges [..., 11, B] of sigma points (atlas coordinates) against their rays' associated segments."""
     x, y, heading = estimation.world_pose(pts_g, arrays)
     ox, oy, ang = sensors.beam_origins(x, y, heading, mounts)
-    a = ang.unsqueeze(-1) + torch.tensor(ray_fan(rays_per_beam), device=pts_g.device)
+    a = ang.unsqueeze(-1) + torch.tensor(sensors.ray_offsets(rays_per_beam), device=pts_g.device)
     far = sensors.ULTRASONIC_MAX_M
     dist = sensors.ray_segment_distance(ox[..., None, None], oy[..., None, None], torch.cos(a).unsqueeze(-1),
                                         torch.sin(a).unsqueeze(-1), *seg, far)

@@ -42,7 +42,6 @@ from marlcc.shared import belief as belief_codec
 from marlcc.shared import sensors, topics
 from marlcc.shared.track import Track, testbed
 from marlcc.vehicle import config as car_config
-from marlcc.vehicle.drivers import maestro
 from marlcc.vehicle.hil_sim import faults as F
 from marlcc.vehicle.hil_sim.devices import (
     MAESTRO_TIMEOUT_S,
@@ -167,11 +166,8 @@ def car_config_dict(car: int, options: FleetOptions, start_s_m: float, ports: li
 
 def motor_calibration(cfg: car_config.CarConfig) -> MotorCalibration:
     """The Maestro mapping the emulated car honours: exactly the one its config tells the runtime."""
-
-    def cal(s: car_config.ServoCalibration) -> maestro.Calibration:
-        return maestro.Calibration(s.channel, s.neutral_us, s.us_per_unit, s.min_us, s.max_us)
-
-    return MotorCalibration(steering=cal(cfg.calibration.steering), throttle=cal(cfg.calibration.throttle))
+    return MotorCalibration(steering=cfg.calibration.steering.to_maestro(),
+                            throttle=cfg.calibration.throttle.to_maestro())
 
 
 def _pdeathsig_hook() -> Callable[[], None] | None:

@@ -1,7 +1,7 @@
 """Loopback devices for tests and the benchmark: a minimal scripted world that plays each car's IMU,
 range finders and Maestro on pseudo-terminals.
 
-Not the HIL emulator (`vehicle/hil_sim/` is the realistic one): cars move with the shared Frenet model,
+Not the HIL world (`vehicle/hil_sim/world.py` is the realistic one): cars move with the shared Frenet model,
 sensors read the shared measurement models plus noise, the front range also sees the car ahead. The
 runtime under test gets nothing but bytes on its ptys, exactly as from real devices. Each fleet name
 the world configures gets a key per car and a roster (`vehicle.keys.provision_fleet`) in a temporary

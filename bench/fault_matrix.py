@@ -70,7 +70,8 @@ def main() -> None:
         err = row.get("fault_car_belief_error_rms_m")
         health = {k.removeprefix("ultrasonic."): v for k, v in (row.get("fault_car_device_health") or {}).items()
                   if v != "ok"}
-        print(f"| {cell} | {row['exit_code']} | {row.get('collisions', '-')} | {row.get('min_gap_m', '-')} | "
+        code = f"{row['exit_code']}{' (starved)' if row.get('starved') else ''}"
+        print(f"| {cell} | {code} | {row.get('collisions', '-')} | {row.get('min_gap_m', '-')} | "
               f"{'-' if link or row.get('reaction_s') is None else row['reaction_s']} | {states or '-'} | "
               f"{'-' if err is None else round(100 * err, 1)} | {health or 'all ok'} |", flush=True)
     fleet_runs.print_misses(rows, "cells", "cell")

@@ -69,6 +69,7 @@ def run(run_dir: Path, controller: str = "policy", seed: int = 0, duration_s: fl
         "guard_states": {c: {k: n for k, n in (v["guard_counts"] or {}).items() if n}
                          for c, v in r["cars"].items()},
         "missed_deadlines": [v["missed_deadlines"] for v in r["cars"].values()],
+        "starved": r["resources"].get("starved"), "imu_rate_emulated_hz": r["resources"].get("imu_rate_emulated_hz"),
     })
     if fault_car is not None:
         car = str(fault_car)
@@ -105,6 +106,10 @@ def print_misses(rows: list[dict], what: str, label: str) -> None:
     """The closing lines of a table: how many rows met the target, then each row that missed it."""
     missed = [r for r in rows if r["exit_code"] != 0 or r.get("collisions")]
     print(f"\n{len(rows) - len(missed)}/{len(rows)} {what} exit 0 without contact")
+    starved = [r[label] if label in r else label.format(**r) for r in rows if r.get("starved")]
+    if starved:
+        print(f"  starved (the machine did not keep the world's rates; the guard's answer to what reached the cars): "
+              f"{', '.join(map(str, starved))}")
     for r in missed:
         print(f"  {r[label] if label in r else label.format(**r)}: exit {r['exit_code']}, "
               f"events {r.get('collision_events')}")

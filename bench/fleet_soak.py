@@ -40,7 +40,8 @@ def main() -> None:
             states = "; ".join(f"{c}: " + ", ".join(f"{k} x{n}" for k, n in s.items() if k != "ok")
                                for c, s in row.get("guard_states", {}).items() if set(s) - {"ok"})
             err = row.get("belief_error_rms_m")
-            print(f"| {controller} | {seed} | {row['exit_code']} | {row.get('collisions', '-')} | "
+            code = f"{row['exit_code']}{' (starved)' if row.get('starved') else ''}"
+            print(f"| {controller} | {seed} | {code} | {row.get('collisions', '-')} | "
                   f"{row.get('min_gap_m', '-')} | {'-' if err is None else round(100 * err, 1)} | {states} |",
                   flush=True)
     fleet_runs.print_misses(rows, "runs", "{controller} seed {seed}")

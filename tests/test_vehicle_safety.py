@@ -318,3 +318,60 @@ def test_a_gyro_offset_makes_the_estimator_inconsistent_within_about_a_second():
         b.estimate(0.05, Sample(imu_gyro_z=0.3, **straight))  # the `wrong` fault: +0.3 rad/s
         ticks += 1
     assert ticks <= 25, ticks
+
+
+# ---------------------------------------------------------------------------------------------- re-localisation
+
+
+def standing_on_the_straight(belief_s: float, front: float, suspect: bool,
+                             heading: float = 0.0) -> tuple[CarBrain, Sample]:
+    """A car standing on the straight before the crossing (the front beam sees the far wall), its belief at
+    belief_s; `suspect`: the estimator was inconsistent over the last metre of the belief's motion."""
+    b = brain()
+    b.estimator.reset(np.array([belief_s, 0.0, heading, 0.0, 0.0]), np.diag([1e-4, 1e-4, 1e-4, 1e-4, 1e-4]))
+    if suspect:
+        b.monitor.odometer_m, b.monitor.suspect_from_m = 1.0, 0.0
+    sample = Sample(imu_accel_xy=[0.0, 0.0], imu_gyro_z=0.0, ranges_new={"front": front, "left": 0.2, "right": 0.2},
+                    ranges_fresh={"front": front, "left": 0.2, "right": 0.2}, imu_age_s=0.01, ranges_age_s=0.05,
+                    device_health=dict(ALL_OK))
+    return b, sample
+
+
+def stand(b: CarBrain, sample: Sample, seconds: float) -> None:
+    for _ in range(int(seconds / 0.05)):
+        b.applied = np.zeros(2)
+        b.estimate(0.05, sample)
+        b.fuse([], 100.0, sample)
+        b.guard(b.linearize(None, np.zeros(2), "cacc"), sample, 0.05)
+
+
+@pytest.mark.parametrize("heading", [0.0, 0.2])
+def test_a_belief_that_ran_ahead_while_the_estimator_was_inconsistent_is_relocalised_from_the_ranges(heading):
+    """A dead motor: the belief ran on to s = 9.2 while the car stood at 8.4 (front range 1.26 m, the walls at
+    the belief say 0.63 m: the beam seems to see through them). Standing, the car finds its place again and
+    its front beam is healthy, so it does not stay in front_fault for ever; a heading error the belief picked
+    up on the way (0.2 rad) is found too (the car stands aligned with its lane)."""
+    b, sample = standing_on_the_straight(9.2, 1.26, suspect=True, heading=heading)
+    stand(b, sample, 4.0)
+    assert b.monitor.relocalisations == 1 and b.monitor.suspect_from_m is None
+    assert abs(b.estimator.mean[0] - 8.4) < 0.08 and b.estimator.std()[0] < 0.06 and abs(b.estimator.mean[2]) < 0.05
+    assert not b.monitor.front_implausible() and b.guard_inputs(sample).front_ok
+    assert b.estimator.counters.relocalisations == 1
+
+
+def test_a_beam_that_sees_through_the_walls_without_an_inconsistency_stays_implausible():
+    """The same readings with a consistent estimator are a broken beam (a `wrong` range finder), not a wrong pose."""
+    b, sample = standing_on_the_straight(9.2, 1.26, suspect=False)
+    stand(b, sample, 4.0)
+    assert b.monitor.relocalisations == 0 and abs(b.estimator.mean[0] - 9.2) < 0.1  # the gate keeps the rest out
+    assert b.monitor.front_implausible() and b.guard_state.counts["front_fault"] > 0
+
+
+@pytest.mark.parametrize("front", [0.3, 2.6])
+def test_relocalisation_never_explains_away_an_obstacle_nor_accepts_what_no_pose_gives(front):
+    """Suspect, with a front range nearer than the walls at the belief (0.3 m: an obstacle; only positions
+    behind are tried, whose walls are farther) or farther than any pose within reach gives (2.6 m): no move."""
+    b, sample = standing_on_the_straight(9.2, front, suspect=True)
+    stand(b, sample, 3.0)
+    assert b.monitor.relocalisations == 0 and abs(b.estimator.mean[0] - 9.2) < 0.1
+    assert b.monitor.suspect_from_m is not None

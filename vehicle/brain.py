@@ -14,7 +14,16 @@ What the brain adds for safety (`SafetyMonitor`), from the car's own sensors and
 - actuator faults: while motor writes fail the prediction stops trusting the command (the Maestro holds
   its last target until its serial timeout, then neutral) and the speed variance grows;
 - zero-speed odometry: commanded speed 0 for `zero_speed_after_s` and a quiet IMU (or none to ask) pin the
-  belief's speed and yaw rate to 0, so a stopped car's belief does not drift into the car behind.
+  belief's speed and yaw rate to 0, so a stopped car's belief does not drift into the car behind;
+- along-track re-localisation: once the estimator was inconsistent, the belief's along-track motion since a
+  little before it (`relocalise_lookback_s`) is not backed by the IMU (a dead motor: the belief ran on while
+  the car stood). Its position along the track is then suspect, and a front beam that sees farther than the
+  walls at that pose is no evidence against the beam. Standing (zero speed), the car looks for the along-track
+  offset, back over at most the distance the belief moved unverified, at which the map explains the front and
+  side beams, and takes it if it is one place (`_relocalise`). Only backwards: the predicted walls move away, so the
+  range brake sees more obstacles, never fewer, and a reading nearer than the walls is never explained away.
+  Without an inconsistency a beam that sees through the walls stays implausible (`front_fault`): a broken
+  beam is not taken for a wrong pose.
 """
 
 from __future__ import annotations
@@ -83,6 +92,14 @@ UNUSABLE = ("high_rate", "byte_rate", "errors", "stuck", "implausible")
 """Beam health states whose readings the estimator does not take (a low rate still gives good readings)."""
 YAW_RESIDUAL_TICKS = 20
 """Ticks over which the IMU's yaw rate and along-track acceleration are held against the command's (1 s at 20 Hz)."""
+RELOCALISE_MOUNTS = ("front", "left", "right")
+"""The beams a re-localisation fits: the front one places the car along the track, the side ones check it (the
+crossing's openings); all three are nearly blind to a heading error of a tenth of a radian, the angled ones are
+not (a belief that ran on through a curve has one)."""
+RELOCALISE_STEP_M = 0.04
+"""Spacing of the along-track offsets `_relocalise` tries (a fit spans about 0.35 m: 3 sigma either side)."""
+RELOCALISE_PERIOD_S = 0.5
+"""At most one re-localisation attempt per this (100 poses, 3 rays a beam: about 15 ms here)."""
 THROUGH_WALL_WINDOW = 30
 """Front readings over which seeing through walls is judged (3 s at 10 Hz; a belief that is briefly off makes a
 good beam look through a wall for a second or so); more than two thirds of them: implausible."""
@@ -108,6 +125,15 @@ class SafetyMonitor:
     """IMU yaw rate minus the kinematic yaw rate of the applied command (v * kappa), the last second of ticks."""
     accel_residuals: deque = field(default_factory=lambda: deque(maxlen=YAW_RESIDUAL_TICKS))
     """IMU along-track acceleration minus the one the belief and the command predict, the last second of ticks."""
+    odometer_m: float = 0.0
+    """Along-track distance the belief has moved since start (the sum of |ds| over ticks)."""
+    odometer_log: deque = field(default_factory=deque)
+    """(time, odometer) of the last safety.relocalise_lookback_s."""
+    suspect_from_m: float | None = None
+    """Odometer reading since which the belief's along-track motion is suspect (None: not suspect)."""
+    relocalise_tried_s: float = -math.inf
+    relocalise_attempts: int = 0
+    relocalisations: int = 0
 
     def front_implausible(self) -> bool:
         n = len(self.through_wall)
@@ -117,7 +143,8 @@ class SafetyMonitor:
         return {"range_obstacle_m": self.range_obstacle_m, "wall_min_m": round(self.wall_min_m, 3),
                 "wall_max_m": round(self.wall_max_m, 3), "front_implausible": self.front_implausible(),
                 "estimator_consistent": self.time_s >= self.inconsistent_until_s,
-                "inconsistent_events": self.inconsistent_events}
+                "inconsistent_events": self.inconsistent_events, "pose_suspect": self.suspect_from_m is not None,
+                "relocalisations": self.relocalisations}
 
 
 @dataclass(frozen=True)
@@ -167,6 +194,7 @@ class CarBrain:
         elif mon.time_s - mon.last_actuator_ok_s > lim.actuator_timeout_s:
             self.written = np.zeros(2)  # the Maestro's serial timeout has sent its outputs home
         self.applied = self.written
+        s_before = float(est.mean[0])
         est.predict(dt, self.applied)
         if not sample.actuator_ok:
             est.inflate_speed(lim.actuator_speed_std_mps**2 * dt)
@@ -177,6 +205,8 @@ class CarBrain:
             if mon.imu_rejects_in_row >= lim.imu_reject_ticks:
                 if mon.time_s >= mon.inconsistent_until_s:
                     mon.inconsistent_events += 1
+                if mon.suspect_from_m is None:  # from before the checks could see it (the 1-s means, 4 ticks)
+                    mon.suspect_from_m = mon.odometer_log[0][1] if mon.odometer_log else mon.odometer_m
                 mon.inconsistent_until_s = mon.time_s + lim.inconsistent_hold_s
         ranges = {m: r for m, r in sample.ranges_new.items()
                   if sample.device_health.get(f"ultrasonic.{m}", "ok") not in UNUSABLE
@@ -185,6 +215,52 @@ class CarBrain:
             est.update_ranges(ranges, self._ahead_for_estimator(dt))
         if self._zero_speed(sample):
             est.update_zero_speed()
+            if mon.suspect_from_m is not None:
+                self._relocalise(sample)
+        self._log_odometer(s_before)
+
+    def _log_odometer(self, s_before: float) -> None:
+        mon, est = self.monitor, self.estimator
+        mon.odometer_m += abs(float(est.residual_x(est.mean, np.array([s_before, 0.0, 0.0, 0.0, 0.0]))[0]))
+        mon.odometer_log.append((mon.time_s, mon.odometer_m))
+        while mon.odometer_log[0][0] < mon.time_s - self.cfg.safety.relocalise_lookback_s:
+            mon.odometer_log.popleft()
+
+    def _relocalise(self, sample: Sample) -> bool:
+        """Re-localise a standing car along the track from its ranges (module docstring). The offsets tried
+        run from 0 back to the distance the belief moved since it became suspect (plus safety.relocalise_margin_m),
+        at the belief's heading error on one attempt and aligned with the lane on the next (a car standing in its
+        lane nearly is; a belief that ran on through a curve may be a few tenths of a radian off). One fits when
+        every usable beam of RELOCALISE_MOUNTS (health, a new reading below the sensor's maximum, the front among
+        them) lies within 3 sigma of what the map gives there (sigma: the range noise and
+        safety.relocalise_std_m together). The fitting offsets must lie in one place (within 4 x 3 sigma of
+        each other); the best is taken with std safety.relocalise_std_m and the front beam's history of
+        seeing through walls (judged at the old pose) is forgotten. True if the belief was re-localised."""
+        mon, lim, est = self.monitor, self.cfg.safety, self.estimator
+        if mon.time_s - mon.relocalise_tried_s < RELOCALISE_PERIOD_S:
+            return False
+        ranges = {m: r for m, r in sample.ranges_new.items()
+                  if m in RELOCALISE_MOUNTS and m in est.mounts and r < sensors.ULTRASONIC_MAX_M
+                  and sample.device_health.get(f"ultrasonic.{m}", "ok") not in UNUSABLE}
+        if "front" not in ranges:
+            return False
+        mon.relocalise_tried_s = mon.time_s
+        mon.relocalise_attempts += 1
+        heading = None if mon.relocalise_attempts % 2 else 0.0
+        reach = mon.odometer_m - mon.suspect_from_m + lim.relocalise_margin_m
+        offsets = -np.arange(0.0, reach + RELOCALISE_STEP_M, RELOCALISE_STEP_M)
+        names = list(ranges)
+        residual = est.ranges_along(offsets, names, heading) - np.array([ranges[m] for m in names])
+        tolerance = 3.0 * math.hypot(est.noise.range_std_m, lim.relocalise_std_m)
+        fits = np.all(np.abs(residual) < tolerance, axis=1)
+        if not fits.any() or np.ptp(offsets[fits]) > 4.0 * tolerance:
+            return False
+        cost = np.where(fits, np.sum(residual * residual, axis=1), np.inf)
+        est.relocalise_along(float(offsets[int(np.argmin(cost))]), lim.relocalise_std_m, heading)
+        mon.suspect_from_m = None
+        mon.through_wall.clear()
+        mon.relocalisations += 1
+        return True
 
     def _imu_mismatch(self, sample: Sample) -> bool:
         """The IMU disagrees with what the belief and the command predict it reads (before the update): the
@@ -213,9 +289,12 @@ class CarBrain:
                 and abs(sum(mon.yaw_residuals)) > lim.imu_yaw_bias_radps * YAW_RESIDUAL_TICKS)
 
     def _zero_speed(self, sample: Sample) -> bool:
-        """Commanded 0 long enough for the car to have stopped, the motor writes going out, the IMU quiet."""
+        """What the Maestro holds (`applied`: the last command that went out, neutral after its timeout) has been 0
+        long enough for the car to have stopped, and the IMU is quiet. A late or failed write does not restart
+        the wait: the Maestro still holds the 0 it had (a fleet test's car lost a third of its zero-speed ticks to
+        late writes on a loaded machine)."""
         lim, mon = self.cfg.safety, self.monitor
-        if self.applied[0] > 0.0 or not sample.actuator_ok:
+        if self.applied[0] > 0.0:
             mon.zero_command_since_s = None
             return False
         if mon.zero_command_since_s is None:

@@ -241,6 +241,14 @@ class SafetySection:
     """|yaw rate| the IMU may show and still be quiet."""
     quiet_accel_mps2: float = 0.3
     """|body acceleration x, y| the IMU may show and still be quiet."""
+    relocalise_lookback_s: float = 5.0
+    """When the estimator turns inconsistent, the belief's along-track motion over this long before is suspect
+    too (the checks need up to a few seconds to see a dead motor); a standing car then re-localises along the
+    track from its ranges, back over at most that motion (`vehicle.brain`)."""
+    relocalise_margin_m: float = 0.2
+    """The re-localisation also looks this much farther back than the belief moved unverified."""
+    relocalise_std_m: float = 0.05
+    """Along-track std of a re-localised belief (and the pose error the ranges' fit allows for)."""
 
 
 @dataclass

@@ -81,6 +81,7 @@ class EstimatorCounters:
     gap_updates: int = 0
     pd_repairs: int = 0
     zero_speed_updates: int = 0
+    relocalisations: int = 0
 
 
 def _nearest_pd(P: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -264,6 +265,37 @@ class BeliefEstimator:
         self._fresh_sigmas = None
         self.counters.zero_speed_updates += 1
         return GateResult(2, 0, float(y @ np.linalg.solve(S, y)))
+
+    def ranges_along(self, offsets_m: np.ndarray, names: list[str], heading_rad: float | None = None) -> np.ndarray:
+        """Expected wall ranges [K, B] of mounts `names` from the belief mean moved along the track by each of
+        offsets_m [K] (d kept; e_psi kept or `heading_rad`), against every wall: the offsets may reach past
+        the walls `walls_seen` keeps."""
+        z = np.repeat(self.ukf.x[None, :], len(offsets_m), axis=0)
+        z[:, 0] = wrap_s(self.arrays, z[:, 0] + np.asarray(offsets_m, dtype=np.float64))
+        if heading_rad is not None:
+            z[:, 2] = heading_rad
+        return estimation.hx_ranges(z, self.arrays, self.walls, tuple(self.mounts[n] for n in names),
+                                    self.rays_per_beam)
+
+    def relocalise_along(self, offset_m: float, std_m: float, heading_rad: float | None = None,
+                         heading_std_rad: float = 0.05) -> None:
+        """Move the belief along the track by offset_m (and set its heading error to heading_rad, if given) and
+        make its along-track std `std_m` (heading std at least heading_std_rad), uncorrelated with the rest:
+        a position found from the ranges, not from the filter's history."""
+        self.ukf.x = self.add_x(self.ukf.x, np.array([offset_m, 0.0, 0.0, 0.0, 0.0]))
+        P = self.ukf.P.copy()
+        moved = [0] if heading_rad is None else [0, 2]
+        variances = [std_m * std_m, max(P[2, 2], heading_std_rad * heading_std_rad)]
+        for i, var in zip(moved, variances, strict=False):
+            P[i, :] = 0.0
+            P[:, i] = 0.0
+            P[i, i] = var
+        if heading_rad is not None:
+            self.ukf.x[2] = wrap_angle(heading_rad)
+        self.ukf.P = P
+        self._repair()
+        self._fresh_sigmas = None
+        self.counters.relocalisations += 1
 
     def update_imu(self, accel_xy_mps2: np.ndarray, yaw_rate_radps: float, u: np.ndarray) -> GateResult:
         """IMU: body acceleration (x, y; gravity removed) and yaw rate, against `hx_imu` under command u."""

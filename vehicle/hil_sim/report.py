@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from marlcc.shared import metrics
+from marlcc.shared import metrics, sensors
 from marlcc.vehicle import config as car_config
 from marlcc.vehicle.hil_sim.fleet import CarRecord, FleetResult
 
@@ -224,10 +224,31 @@ def build_report(result: FleetResult) -> dict[str, Any]:
         "runtimes_cpu_percent_total": _r(sum(c["cpu_percent"] or 0.0 for c in per_car.values()), 1),
         "world_overrun_steps": result.overrun_steps,
         "world_late_ticks": result.late_ticks,
+        "device_bytes_dropped_unread": sum(d.get("bytes_dropped_unread", 0) for d in result.device_stats.values()),
+        "imu_rate_emulated_hz": _r(float(np.median([d["imu_packets"] / 3.0 for d in result.device_stats.values()]))
+                                   / world.time_s, 1) if world.time_s > 0 and result.device_stats else None,
     }
+    report["resources"]["starved"] = starved(report["resources"], len(t))
     report["devices"] = result.device_stats
     report["monitor"] = result.monitor
     return report
+
+
+STARVED_OVERRUN_FRACTION = 0.01
+"""A run whose world dropped more than this fraction of its steps did not keep real time."""
+STARVED_IMU_FRACTION = 0.9
+"""A run whose emulated IMUs sent fewer than this fraction of their packets (median car) did not keep their rate."""
+
+
+def starved(resources: dict[str, Any], steps: int) -> bool:
+    """The machine did not keep up: the world dropped steps (more than STARVED_OVERRUN_FRACTION), or its IMUs
+    fell below their rate (a device skips the frames of a late wake-up instead of bursting them, so a loop
+    that wakes every 20 ms sends 50 of 100 packets a second). The runtimes then really got their IMU at a low
+    rate (`imu_fault` low_rate on every car, a parked fleet, is the guard's right answer): such a run tests the
+    machine, not the cars."""
+    overrun = resources["world_overrun_steps"] > STARVED_OVERRUN_FRACTION * max(steps, 1)
+    rate = resources.get("imu_rate_emulated_hz")
+    return bool(overrun or (rate is not None and rate < STARVED_IMU_FRACTION * sensors.IMU_RATE_HZ))
 
 
 def write_report(report: dict[str, Any], path: str | Path) -> Path:
@@ -272,6 +293,8 @@ def summary_table(report: dict[str, Any]) -> str:
         ("CPU world / runtimes (% of a core)",
          f"{res.get('world_cpu_percent_of_run')} / {res.get('runtimes_cpu_percent_total')}"),
         ("RSS per runtime", ", ".join(f"{c.get('rss_mb')}" for c in report["cars"].values()) + " MB"),
+        ("machine kept up", "no: STARVED (world overrun steps {world_overrun_steps}, IMU {imu_rate_emulated_hz} Hz "
+                            "emulated)".format(**res) if res.get("starved") else "yes"),
     ]
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"| {k:<{width}} | {v} |" for k, v in rows)

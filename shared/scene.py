@@ -2,7 +2,7 @@
 
 One implementation for the trainer (torch, egos [E, N], others [E, N, M]) and the car (numpy, one
 ego [1], its fused neighbours [1, M]), array-module generic through `shared.xp.ops_for`: egos have
-leading dims [...], the cars they know of [..., M] (M may be 0 on the car: pass zero-width arrays).
+leading dims [...], the cars they know of [..., M], M >= 1 (the car pads "no neighbour" with one invalid row).
 Nothing here reads the true state: an ego knows its own belief, its latest ranges and the other cars'
 (age-compensated) beliefs; the simulator's truth goes through the same functions for its contact and
 reward bookkeeping.
@@ -147,9 +147,6 @@ def neighbour_slots(mean: Any, route: Any, other_mean: Any, other_route: Any, ot
     dist = xp.where(valid, xp.sqrt(dx * dx + dy * dy), xp.full_like(dx, 1e9))
     zero = xp.zeros_like(mean[..., 0])
     k = min(NEIGHBOUR_SLOTS, dist.shape[-1])
-    if k == 0:
-        return {observation.neighbour_feature_name(slot, q): zero for slot in range(NEIGHBOUR_SLOTS)
-                for q in ("present", "rel_x", "rel_y", "rel_vx", "rel_vy", "age")}
     d, idx = xp.smallest_k(dist, k)
     present = d < 1e8
     rel_x, rel_y = features.to_body_frame(xp.take(dx, idx), xp.take(dy, idx), heading[..., None])
@@ -159,11 +156,11 @@ def neighbour_slots(mean: Any, route: Any, other_mean: Any, other_route: Any, ot
     rvx, rvy = features.to_body_frame(ovx - evx[..., None], ovy - evy[..., None], heading[..., None])
     age = xp.take(other_age, idx)
     out = {}
-    for slot in range(NEIGHBOUR_SLOTS):
-        for name, val in (("present", xp.to_float(present)), ("rel_x", rel_x), ("rel_y", rel_y), ("rel_vx", rvx),
-                          ("rel_vy", rvy), ("age", age)):
-            value = xp.where(present[..., slot], val[..., slot], zero) if slot < k else zero
-            out[observation.neighbour_feature_name(slot, name)] = value
+    for name, val in (("present", xp.to_float(present)), ("rel_x", rel_x), ("rel_y", rel_y), ("rel_vx", rvx),
+                      ("rel_vy", rvy), ("age", age)):
+        val = xp.where(present, val, xp.zeros_like(val))  # an empty slot reads 0
+        for slot in range(NEIGHBOUR_SLOTS):
+            out[observation.neighbour_feature_name(slot, name)] = val[..., slot] if slot < k else zero
     return out
 
 

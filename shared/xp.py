@@ -17,6 +17,8 @@ def _np_where_safe_div(num: Any, den: Any, eps: float) -> Any:
 
 
 def _np_take(x: Any, idx: Any) -> Any:
+    if x.ndim == 2 and idx.ndim == 2:  # the car's [1, M] case, without take_along_axis's index building
+        return x[np.arange(x.shape[0])[:, None], idx]
     return np.take_along_axis(x, idx, axis=-1)
 
 

@@ -68,14 +68,24 @@ _ROUTE = np.zeros(1, dtype=np.int64)
 
 def _others(neighbours: list[FusedNeighbour]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The neighbours as the shared scene's "others" [1, M]: means [1, M, 5], variances, routes, ages, valid
-    (no neighbour: one invalid row, so every reduction has something to reduce)."""
+    (no neighbour: one invalid row, so every reduction has something to reduce). The three calls of a tick
+    (car ahead, conflict, observation) share one conversion of the same neighbours."""
+    key = tuple(id(n) for n in neighbours)
+    if _LAST_OTHERS and _LAST_OTHERS[0] == key:
+        return _LAST_OTHERS[2]
     if not neighbours:
-        return np.zeros((1, 1, 5)), np.zeros((1, 1, 5)), np.zeros((1, 1), np.int64), np.zeros((1, 1)), \
-            np.zeros((1, 1), bool)
-    means = np.stack([n.mean for n in neighbours])[None]
-    var = np.stack([np.diag(n.cov) for n in neighbours])[None]
-    ages = np.array([[n.age_s for n in neighbours]])
-    return means, var, np.zeros(ages.shape, np.int64), ages, np.ones(ages.shape, bool)
+        out = (np.zeros((1, 1, 5)), np.zeros((1, 1, 5)), np.zeros((1, 1), np.int64), np.zeros((1, 1)),
+               np.zeros((1, 1), bool))
+    else:
+        ages = np.array([[n.age_s for n in neighbours]])
+        out = (np.array([[n.mean for n in neighbours]], dtype=float),
+               np.array([[n.cov.diagonal() for n in neighbours]], dtype=float), np.zeros(ages.shape, np.int64), ages,
+               np.ones(ages.shape, bool))
+    _LAST_OTHERS[:] = [key, list(neighbours), out]  # the objects are held so that their ids stay theirs
+    return out
+
+
+_LAST_OTHERS: list = []
 
 
 def find_ahead(own_mean: np.ndarray, own_var_s: float, neighbours: list[FusedNeighbour], track: Track,

@@ -108,9 +108,15 @@ def age_compensate(mean: Any, age_s: Any, accel_along_mps2: Any = 0.0) -> Any:
     )
 
 
+def age_inflation_var(age_s: Any, noise: NoiseModel = NOISE) -> Any:
+    """Variances [..., 5] added to an age-compensated belief of age [...] (process noise over the age): the
+    trainer's neighbour view (batched) and the car's fusion (`age_inflation`) both use this."""
+    return ops_for(age_s).stack([age_s * (std * std) for std in noise.process_std], axis=-1)
+
+
 def age_inflation(age_s: float, noise: NoiseModel = NOISE) -> np.ndarray:
-    """Covariance added to an age-compensated belief (process noise over the age)."""
-    return noise.process_cov(max(0.0, float(age_s)))
+    """Covariance [5, 5] added to an age-compensated belief (`age_inflation_var` on the diagonal)."""
+    return np.diag(age_inflation_var(np.float64(max(0.0, float(age_s))), noise))
 
 
 def wall_segments(walls: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

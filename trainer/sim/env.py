@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from marlcc.shared import controllers as shared_controllers
 from marlcc.shared import features
 from marlcc.shared.estimation import NOISE
 from marlcc.shared.model import Randomization, randomize
@@ -338,8 +339,7 @@ class FleetEnv:
 
     def _assist_lateral(self, z: torch.Tensor, raw: bool) -> torch.Tensor:
         """Lane-keeping lateral virtual control (raw=True: as a curvature correction for the no-DGC ablation)."""
-        d_dot = features.lateral_rate(z[..., 2], z[..., 3], z[..., 4], self.nominal.ref_offset_m)
-        lateral = features.lane_keeping_accel(z[..., 1], d_dot)
+        lateral = shared_controllers.lane_keeping(z, self.nominal.ref_offset_m, self.ctrl)
         if not raw:
             return lateral
         return lateral / torch.clamp(z[..., 3], min=0.2) ** 2

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import torch
 
 from marlcc.shared import scene
-from marlcc.shared.estimation import NOISE, age_compensate
+from marlcc.shared.estimation import NOISE, age_compensate, age_inflation_var
 from marlcc.shared.sensors import MOUNT_NAMES
 from marlcc.trainer.sim import comms
 from marlcc.trainer.sim.core import RouteMap
@@ -51,8 +51,7 @@ def neighbour_view(held_msg: torch.Tensor, held_stamp: torch.Tensor, now_s: torc
     var = held_msg[..., comms.VAR]
     if compensate:
         mean = age_compensate(mean, age, held_msg[..., comms.ACCEL])
-        rate = torch.tensor([s * s for s in NOISE.process_std], device=age.device)
-        var = var + rate * age.unsqueeze(-1)
+        var = var + age_inflation_var(age, NOISE)
     return View(mean, var, held_msg[..., comms.ROUTE].long(), age, valid)
 
 

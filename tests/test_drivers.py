@@ -79,5 +79,6 @@ def test_maestro_calibration_limits_and_inverse():
     assert cal.pulse_us(0.0) == 1500 and cal.pulse_us(10) == 1100 and cal.pulse_us(-10) == 1900
     assert cal.value(cal.pulse_us(0.2)) == pytest.approx(0.2)
     assert cal.command(0.0) == maestro.encode_set_target(0, 6000)
+    assert cal.target_value(4 * 1340) == pytest.approx(0.2) and cal.target_value(4 * 1000) == pytest.approx(0.5)
     with pytest.raises(ValueError, match="neutral"):
         maestro.Calibration(channel=1, neutral_us=900, us_per_unit=100)

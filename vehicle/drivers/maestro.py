@@ -51,6 +51,11 @@ class Calibration:
         """Inverse of `pulse_us` (inside the limits)."""
         return (pulse_us - self.neutral_us) / self.us_per_unit
 
+    def target_value(self, target_quarter_us: int) -> float:
+        """The value a received Set Target stands for, its pulse clamped to the limits as the servo does (the
+        emulators' side of `command`)."""
+        return self.value(min(self.max_us, max(self.min_us, target_quarter_us / 4.0)))
+
     def command(self, value: float) -> bytes:
         return encode_set_target(self.channel, round(4.0 * self.pulse_us(value)))
 

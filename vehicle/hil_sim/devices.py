@@ -220,8 +220,7 @@ class MotorEmulator:
         cal = self.calibration
         for index, c in enumerate((cal.throttle, cal.steering)):
             if channel == c.channel:
-                pulse = min(c.max_us, max(c.min_us, target_quarter_us / 4.0))
-                self.commanded[index] = c.value(pulse)
+                self.commanded[index] = c.target_value(target_quarter_us)
                 self.last_command_s = now
                 self._fresh = True
                 self.commands += 1

@@ -138,8 +138,8 @@ class LoopbackWorld:
         for channel, target in car.motor_parser.feed(car.motor.read()):
             pulses[channel] = target
             if channel == self.throttle.channel and self.steering.channel in pulses:
-                speed = self.throttle.value(pulses[self.throttle.channel] / 4.0)
-                angle = self.steering.value(pulses[self.steering.channel] / 4.0)
+                speed = self.throttle.target_value(pulses[self.throttle.channel])
+                angle = self.steering.target_value(pulses[self.steering.channel])
                 car.u = np.array([max(0.0, speed), float(curvature_from_steering(angle, self.params.wheelbase_m))])
                 car.commands.append((self.t, speed, angle))
 

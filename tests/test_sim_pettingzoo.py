@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+import torch
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 import marlcc.trainer  # noqa: F401
@@ -91,3 +92,19 @@ def test_render_rgb_array():
     assert len(np.unique(frame.reshape(-1, 3), axis=0)) > 3  # walls and cars drawn, not a blank canvas
     with pytest.raises(ValueError, match="render_mode='rgb_array'"):
         FleetParallelEnv("testbed", seed=0).render()
+
+
+def test_torchrl_pettingzoo_wrapper_masks_the_non_learners():
+    """TorchRL's PettingZooWrapper (what BenchMARL's PettingZoo path uses) builds its per-agent mask from the agent
+    list: with agents='learners' the mask is exactly the learning flags, episode after episode."""
+    pytest.importorskip("torchrl", reason="the ecosystem extra is not installed")
+    from torchrl.envs.libs.pettingzoo import PettingZooWrapper
+    from torchrl.envs.utils import check_env_specs
+
+    env = PettingZooWrapper(FleetParallelEnv("testbed", seed=0, horizon_s=0.5), use_mask=True,
+                            categorical_actions=False)
+    check_env_specs(env)
+    td = env.rollout(30, break_when_any_done=False)
+    mask, learning = td["next", "car", "mask"], td["next", "car", "info", "learning"]
+    assert torch.equal(mask, learning) and bool((mask.sum(-1) == 3).all())
+    assert len({tuple(m.tolist()) for m in mask}) > 1  # new humans drawn in later episodes

@@ -113,37 +113,48 @@ def episode_return(rollout) -> float:
 
 
 class ProgressLog(Callback):
-    """A BenchMARL callback writing `marlcc-train train`'s progress.csv columns (episode_return: the mean
-    team return of the episodes that ended in the batch, from BenchMARL's RewardSum) and keeping the returns
-    of BenchMARL's last evaluation."""
+    """A BenchMARL callback writing `marlcc-train train`'s progress.csv columns after each iteration's update
+    (episode_return: the mean team return of the episodes that ended in the batch, from BenchMARL's RewardSum;
+    wall_s: training time since the experiment's setup, BenchMARL's evaluations excluded) and keeping the
+    returns of BenchMARL's last evaluation."""
 
-    def __init__(self, path: pathlib.Path, start: float) -> None:
+    def __init__(self, path: pathlib.Path) -> None:
         super().__init__()
-        self.path, self.start, self.iteration, self.frames = path, start, 0, 0
-        self.last_time = start
+        self.path, self.iteration, self.frames = path, 0, 0
+        self.start = self.last_time = time.monotonic()
+        self.eval_s = self.train_s = 0.0
+        self.pending: dict[str, Any] = {}
         self.eval_returns: list[float] = []
         """BenchMARL's last evaluation: each episode's team return (cut at its first done, as its logger does)."""
         with path.open("w", newline="") as fh:
             csv.DictWriter(fh, fieldnames=CSV_FIELDS).writeheader()
 
+    def on_setup(self) -> None:
+        self.start = self.last_time = time.monotonic()
+
     def on_batch_collected(self, batch) -> None:
-        self.write(batch)
-
-    def on_evaluation_end(self, rollouts) -> None:
-        self.eval_returns = [episode_return(r) for r in rollouts]
-
-    def write(self, batch) -> None:
-        now = time.monotonic()
         done = batch["next", "done"].squeeze(-1)
         returns = batch["next", GROUP, "episode_reward"].mean(-2).squeeze(-1)[done]
+        self.pending = {"frames": batch.numel(), "episodes": int(returns.numel()),
+                        "episode_return": float(returns.mean()) if returns.numel() else ""}
+
+    def on_train_end(self, training_td, group: str) -> None:
+        now = time.monotonic()
         self.iteration += 1
-        self.frames += batch.numel()
-        row = {"iteration": self.iteration, "global_step": self.frames, "wall_s": round(now - self.start, 2),
-               "episode_return": float(returns.mean()) if returns.numel() else "", "episodes": int(returns.numel()),
-               "frames_per_s": round(batch.numel() / max(now - self.last_time, 1e-9), 1)}
-        self.last_time = now
+        self.frames += self.pending["frames"]
+        row = {"iteration": self.iteration, "global_step": self.frames,
+               "wall_s": round(now - self.start - self.eval_s, 2), "episode_return": self.pending["episode_return"],
+               "episodes": self.pending["episodes"],
+               "frames_per_s": round(self.pending["frames"] / max(now - self.last_time, 1e-9), 1)}
+        self.last_time, self.train_s = now, row["wall_s"]
         with self.path.open("a", newline="") as fh:
             csv.DictWriter(fh, fieldnames=CSV_FIELDS).writerow(row)
+
+    def on_evaluation_end(self, rollouts) -> None:
+        now = time.monotonic()
+        self.eval_s += now - self.last_time
+        self.last_time = now
+        self.eval_returns = [episode_return(r) for r in rollouts]
 
 
 def run(args: BaselineArgs, run_dir: pathlib.Path) -> dict[str, Any]:
@@ -160,7 +171,7 @@ def run(args: BaselineArgs, run_dir: pathlib.Path) -> dict[str, Any]:
     (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=2))
     task = FleetTask[args.scenario.upper()].get_task({"reward": args.reward_mode, "env_kwargs": args.env_kwargs})
     start = time.monotonic()
-    progress = ProgressLog(run_dir / "progress.csv", start)
+    progress = ProgressLog(run_dir / "progress.csv")
     experiment = Experiment(task=task, algorithm_config=algorithm_config(args.algorithm),
                             model_config=MlpConfig.get_from_yaml(), critic_model_config=MlpConfig.get_from_yaml(),
                             seed=args.seed, config=experiment_config(args, run_dir),
@@ -173,7 +184,8 @@ def run(args: BaselineArgs, run_dir: pathlib.Path) -> dict[str, Any]:
                                env.fleet.action_scale.tolist(),
                                training={"library": "benchmarl", **dataclasses.asdict(args)})
     summary = {"run": args.run_name, "frames": experiment.total_frames, "wall_s": round(wall, 1),
-               "frames_per_s": round(experiment.total_frames / wall, 1),
+               "train_wall_s": progress.train_s,
+               "frames_per_s": round(experiment.total_frames / max(progress.train_s, 1e-9), 1),
                "benchmarl_folder": str(experiment.folder_name),
                "benchmarl_eval_return": (sum(progress.eval_returns) / len(progress.eval_returns)
                                          if progress.eval_returns else None),

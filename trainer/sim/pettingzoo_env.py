@@ -4,7 +4,8 @@
 | ------------- | ----- |
 | possible_agents | "car_0" .. "car_{N-1}" (every car of the scenario) |
 | agents        | `agents="learners"` (default): the episode's learning cars; `"all"`: every car (others ignored) |
-| infos         | `learning` (bool: the car is a learner this episode), `final` (True on the episode's last step) |
+| infos         | `learning` (bool: a learner this episode), `final` (True on the episode's last step) |
+| reset         | observations and infos of every car (the `learning` flags are the mask), then steps of `agents` only |
 | observation   | Box(-inf, inf, (46,)): the `shared.observation.LAYOUT` features of the car's belief |
 | state         | `state()` / `state_space`: `FleetEnv.global_state()` (truth, for a centralized critic) |
 | action        | Box(-1, 1, (2,)) times the env's `action_scale`: the virtual control (s'', d'') |
@@ -95,8 +96,7 @@ class FleetParallelEnv(ParallelEnv):
         self._state = out.state[0].cpu().numpy().astype(np.float32)
         self.agents = self._live()
         self._reset_pending = False
-        obs, infos = self._obs(out.obs), self._infos(final=False)
-        return {a: obs[a] for a in self.agents}, {a: infos[a] for a in self.agents}
+        return self._obs(out.obs), self._infos(final=False)  # every car: `learning` tells wrappers who acts
 
     def step(self, actions: dict[str, np.ndarray]):
         if self._reset_pending:

@@ -375,3 +375,25 @@ def test_relocalisation_never_explains_away_an_obstacle_nor_accepts_what_no_pose
     stand(b, sample, 3.0)
     assert b.monitor.relocalisations == 0 and abs(b.estimator.mean[0] - 9.2) < 0.1
     assert b.monitor.suspect_from_m is not None
+
+
+def test_a_side_or_angled_beam_that_repeats_itself_while_moving_is_stuck_and_not_used():
+    """A stuck front_left range finder (the fault matrix's ultrasonic.front_left:stuck) pulled the belief's lateral
+    pose until the car touched the wall at 0.83 m/s; the brain now drops a beam that repeats itself while moving."""
+    b = brain()
+    b.estimator.reset(np.array([8.5, 0.0, 0.0, 0.5, 0.0]), np.diag([1e-4, 1e-4, 1e-4, 1e-4, 1e-4]))
+    rng = np.random.default_rng(0)
+    for k in range(LIM.front_stuck_samples + 5):
+        ranges = {"front": 1.19 - 0.025 * k + rng.normal(0, 0.01), "front_left": 0.412,
+                  "right": 0.2 + rng.normal(0, 0.01)}
+        b.applied = np.array([0.5, 0.0])
+        b.estimate(0.05, Sample(ranges_new=ranges, ranges_fresh=ranges, imu_age_s=0.01, ranges_age_s=0.05,
+                                device_health=dict(ALL_OK)))
+        b.applied = np.array([0.5, 0.0])
+    assert b.stuck("front_left") and not b.stuck("right") and not b.stuck("front")
+    assert b.guard_inputs(Sample(device_health=dict(ALL_OK))).lateral_ok  # the right beam still keeps the lane
+    standing = brain()
+    for _ in range(LIM.front_stuck_samples + 5):  # a standing car's beams may repeat themselves
+        standing.estimate(0.05, Sample(ranges_new={"left": 0.2}, ranges_fresh={"left": 0.2}, imu_age_s=0.01,
+                                       ranges_age_s=0.05, device_health=dict(ALL_OK)))
+    assert not standing.stuck("left")

@@ -8,7 +8,9 @@ What the brain adds for safety (`SafetyMonitor`), from the car's own sensors and
 - the range brake's input: the raw front range against the wall range the map predicts at the car's pose,
   spread over the pose uncertainty (`wall_range_spread`): nearer than the nearest predicted wall is an
   obstacle; farther than the farthest one, most of the time, is a beam that sees through walls (implausible);
-- front-beam health over time (device health from the runtime, stuck or implausible readings);
+- front-beam health over time (device health from the runtime, stuck or implausible readings); every other
+  beam that repeats its reading safety.front_stuck_samples times in a row while the car is told to move is
+  stuck too (the runtime checks the front one): the estimator stops taking it and it keeps no lane;
 - estimator consistency: IMU updates rejected tick after tick (a stuck or wrong IMU, or a car that does not
   move as commanded: a dead motor) -> `estimator_inconsistent`, held for `inconsistent_hold_s`;
 - actuator faults: while motor writes fail the prediction stops trusting the command (the Maestro holds
@@ -132,6 +134,8 @@ class SafetyMonitor:
     suspect_from_m: float | None = None
     """Odometer reading since which the belief's along-track motion is suspect (None: not suspect)."""
     relocalise_tried_s: float = -math.inf
+    repeats: dict = field(default_factory=dict)
+    """Mount -> (its last reading, how many readings in a row repeated it while the car was told to move)."""
     relocalise_attempts: int = 0
     relocalisations: int = 0
 
@@ -208,8 +212,9 @@ class CarBrain:
                 if mon.suspect_from_m is None:  # from before the checks could see it (the 1-s means, 4 ticks)
                     mon.suspect_from_m = mon.odometer_log[0][1] if mon.odometer_log else mon.odometer_m
                 mon.inconsistent_until_s = mon.time_s + lim.inconsistent_hold_s
+        self._observe_repeats(sample)
         ranges = {m: r for m, r in sample.ranges_new.items()
-                  if sample.device_health.get(f"ultrasonic.{m}", "ok") not in UNUSABLE
+                  if sample.device_health.get(f"ultrasonic.{m}", "ok") not in UNUSABLE and not self.stuck(m)
                   and not (m == "front" and mon.front_implausible())}
         if ranges:
             est.update_ranges(ranges, self._ahead_for_estimator(dt))
@@ -218,6 +223,20 @@ class CarBrain:
             if mon.suspect_from_m is not None:
                 self._relocalise(sample)
         self._log_odometer(s_before)
+
+    def _observe_repeats(self, sample: Sample) -> None:
+        """Count each beam's bit-identical readings in a row while the car is told to move (the front beam's
+        stuck check is the runtime's; a beam at its maximum repeats whenever nothing is in range)."""
+        moving = self.applied[0] > 0.0
+        for m, r in sample.ranges_new.items():
+            last, n = self.monitor.repeats.get(m, (None, 0))
+            if r >= sensors.ULTRASONIC_MAX_M:
+                continue
+            self.monitor.repeats[m] = (r, n + 1 if r == last and moving else 0 if r != last else n)
+
+    def stuck(self, mount: str) -> bool:
+        """A beam other than the front one repeated itself front_stuck_samples times while the car moved."""
+        return mount != "front" and self.monitor.repeats.get(mount, (None, 0))[1] >= self.cfg.safety.front_stuck_samples
 
     def _log_odometer(self, s_before: float) -> None:
         mon, est = self.monitor, self.estimator
@@ -228,7 +247,8 @@ class CarBrain:
 
     def _relocalise(self, sample: Sample) -> bool:
         """Re-localise a standing car along the track from its ranges (module docstring). The offsets tried
-        run from 0 back to the distance the belief moved since it became suspect (plus safety.relocalise_margin_m),
+        run from 0 back to the distance the belief moved since it became suspect (plus safety.relocalise_margin_m,
+        at most safety.relocalise_max_m),
         at the belief's heading error on one attempt and aligned with the lane on the next (a car standing in its
         lane nearly is; a belief that ran on through a curve may be a few tenths of a radian off). One fits when
         every usable beam of RELOCALISE_MOUNTS (health, a new reading below the sensor's maximum, the front among
@@ -247,7 +267,7 @@ class CarBrain:
         mon.relocalise_tried_s = mon.time_s
         mon.relocalise_attempts += 1
         heading = None if mon.relocalise_attempts % 2 else 0.0
-        reach = mon.odometer_m - mon.suspect_from_m + lim.relocalise_margin_m
+        reach = min(mon.odometer_m - mon.suspect_from_m + lim.relocalise_margin_m, lim.relocalise_max_m)
         offsets = -np.arange(0.0, reach + RELOCALISE_STEP_M, RELOCALISE_STEP_M)
         names = list(ranges)
         residual = est.ranges_along(offsets, names, heading) - np.array([ranges[m] for m in names])
@@ -430,7 +450,8 @@ class CarBrain:
             front_ok=mon.front_bad_since_s is None,
             front_bad_s=0.0 if mon.front_bad_since_s is None else mon.time_s - mon.front_bad_since_s,
             imu_ok=sample.healthy("imu"),
-            lateral_ok=not lateral or any(sample.healthy(d) for d in lateral),
+            lateral_ok=not lateral or any(sample.healthy(d) and not self.stuck(d.removeprefix("ultrasonic."))
+                                          for d in lateral),
             actuator_ok=sample.actuator_ok,
             estimator_consistent=mon.time_s >= mon.inconsistent_until_s,
             starting="starting" in sample.device_health.values(),

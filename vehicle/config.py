@@ -203,7 +203,8 @@ class SafetySection:
     stop_reaction_s: float = 0.15
     """Reaction time (range period + actuator lag) allowed for when capping the speed to stop within the gap."""
     front_stuck_samples: int = 20
-    """This many identical front ranges in a row (below the sensor's maximum) while moving: the beam is stuck."""
+    """This many identical ranges of one beam in a row (below the sensor's maximum) while moving: the beam is stuck
+    (the front one: the runtime's device health; the others: the brain stops taking them)."""
     front_degraded_speed_mps: float = 0.2
     """Front beam unhealthy: crawl at most this fast for front_degraded_s, then stop under control."""
     front_degraded_s: float = 2.0
@@ -247,6 +248,8 @@ class SafetySection:
     track from its ranges, back over at most that motion (`vehicle.brain`)."""
     relocalise_margin_m: float = 0.2
     """The re-localisation also looks this much farther back than the belief moved unverified."""
+    relocalise_max_m: float = 5.0
+    """The re-localisation looks back at most this far (a third of the testbed's lap; bounds its cost)."""
     relocalise_std_m: float = 0.05
     """Along-track std of a re-localised belief (and the pose error the ranges' fit allows for)."""
 

@@ -1,5 +1,6 @@
 """ONNX export of the actor: valid model, onnxruntime == torch, metadata, layout check."""
 
+import copy
 import dataclasses
 import json
 import math
@@ -45,7 +46,17 @@ def test_the_model_is_one_valid_file(exported):
 
 
 def test_onnxruntime_matches_torch_on_10000_observations(trained_like_actor, exported):
-    assert export.max_deviation(trained_like_actor, exported, count=10_000) < 1e-5
+    check = export.export_check(trained_like_actor, exported, count=10_000)
+    assert check.ok, check
+    assert check.onnx_error <= 2.0 * check.torch_error + 1e-6 and check.onnx_vs_torch < 1e-3
+
+
+def test_the_export_check_catches_a_model_that_is_not_the_actor(trained_like_actor, exported):
+    other = copy.deepcopy(trained_like_actor)
+    with torch.no_grad():
+        other.net[-1].bias.add_(1e-3)  # a last-layer offset of 1e-3 before the squashing
+    check = export.export_check(other, exported, count=1_000)
+    assert not check.ok and check.onnx_error > 1e-4
 
 
 def test_outputs_are_bounded_and_depend_on_the_input(exported):
@@ -138,7 +149,7 @@ def test_the_safety_layer_brakes_for_a_stopped_car_and_travels_in_the_model(trai
     assert out[3, 0] == -1.0 and out[4, 0] == 1.0
     assert torch.equal(out[:, 1], push[:, 1])  # the lateral action is untouched
     path = export.export_actor(actor, tmp_path / "safe.onnx", "testbed", "marlcc", [3.0, 1.5], commit="abc")
-    assert export.max_deviation(actor, path, count=10_000) < 1e-5
+    assert export.export_check(actor, path, count=10_000).ok
     session, _ = export.load_policy(path)
     got = session.run(["action"], {"obs": obs.numpy()})[0]
     assert got[0, 0] == pytest.approx(-1.0) and np.allclose(got, actor(obs).detach().numpy(), atol=1e-6)

@@ -352,10 +352,12 @@ def cmd_export(ns: argparse.Namespace) -> int:
                                training=training)
     print(f"wrote {path} ({path.stat().st_size:,} bytes)")
     if ns.check:
-        dev = export.max_deviation(actor, path, count=ns.check)
-        print(f"onnxruntime vs torch on {ns.check} observations: max |diff| = {dev:.2e}")
-        if dev > 1e-5:
-            print("marlcc-train export: deviation above 1e-5", file=sys.stderr)
+        check = export.export_check(actor, path, count=ns.check)
+        print(f"on {ns.check} observations, max |diff| to the float64 actor: onnxruntime {check.onnx_error:.2e}, "
+              f"float32 torch {check.torch_error:.2e} (onnxruntime vs torch {check.onnx_vs_torch:.2e})")
+        if not check.ok:
+            print("marlcc-train export: the model is less exact than float32 torch (over twice its rounding, "
+                  "or 1e-3)", file=sys.stderr)
             return 1
     return 0
 

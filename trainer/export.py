@@ -9,9 +9,11 @@ observation normalization is part of the actor, so it is exported too.
 
 from __future__ import annotations
 
+import copy
 import pathlib
 import subprocess
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import onnx
@@ -97,11 +99,39 @@ def load_policy(path: str | pathlib.Path):
     return session, scale
 
 
+def _check_observations(count: int, seed: int) -> torch.Tensor:
+    return 3.0 * torch.randn(count, LAYOUT.size, generator=torch.Generator().manual_seed(seed))
+
+
 def max_deviation(actor: nn.Module, path: str | pathlib.Path, count: int = 10_000, seed: int = 0) -> float:
     """Largest |onnxruntime - torch| over `count` random observations (standard normal features, x3)."""
+    return export_check(actor, path, count, seed).onnx_vs_torch
+
+
+@dataclass(frozen=True)
+class ExportCheck:
+    onnx_error: float
+    """Largest |onnxruntime - float64 torch| over the check observations."""
+    torch_error: float
+    """Largest |float32 torch - float64 torch|: the rounding any float32 run of this actor makes."""
+    onnx_vs_torch: float
+
+    @property
+    def ok(self) -> bool:
+        """The model is as exact as float32 torch is (twice its rounding, plus 1e-6), and never off by 1e-3.
+
+        A fixed bound against float32 torch does not carry between machines: both sides round, and how
+        depends on the CPU's kernels (torch's own float32 error was 6.8e-5 on a trained-like actor here)."""
+        return self.onnx_error <= 2.0 * self.torch_error + 1e-6 and self.onnx_error < 1e-3
+
+
+def export_check(actor: nn.Module, path: str | pathlib.Path, count: int = 10_000, seed: int = 0) -> ExportCheck:
+    """onnxruntime and float32 torch against a float64 copy of the actor on `count` random observations."""
     session, _ = load_policy(path)
-    obs = 3.0 * torch.randn(count, LAYOUT.size, generator=torch.Generator().manual_seed(seed))
+    obs = _check_observations(count, seed)
     with torch.no_grad():
         expected = DeterministicPolicy(actor).eval()(obs).numpy()
+        exact = DeterministicPolicy(copy.deepcopy(actor).double()).eval()(obs.double()).numpy()
     got = session.run([policy_meta.OUTPUT_NAME], {policy_meta.INPUT_NAME: obs.numpy()})[0]
-    return float(np.abs(got - expected).max())
+    return ExportCheck(onnx_error=float(np.abs(got - exact).max()), torch_error=float(np.abs(expected - exact).max()),
+                       onnx_vs_torch=float(np.abs(got - expected).max()))

@@ -91,7 +91,8 @@ def main() -> None:
     for name, ev in evals.items():
         row = rows.get(name, {})
         fps, median = row.get("frames_per_s", float("nan")), row.get("median_iteration_frames_per_s", float("nan"))
-        print(f"{name:<17}{fps:>10.1f}{median:>12.1f}{ev['return_mean']:>13.2f}"
+        ret = ev["return_mean"]  # None: no finite return (a policy that outputs NaN)
+        print(f"{name:<17}{fps:>10.1f}{median:>12.1f}{'n/a' if ret is None else f'{ret:.2f}':>13}"
               f"{ev['collision_free_episodes']:>11}/{ev['episodes']}")
     report = {"scenario": a.scenario, "budget": a.budget, "envs": a.envs, "steps": a.steps, "training": rows,
               "evaluation": evals}

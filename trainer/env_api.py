@@ -72,3 +72,14 @@ class VecEnv(Protocol):
         advancing it. The full coalition equals the real step's team reward.
         """
         ...
+
+
+def check_rollout_budget(args: object, counts: tuple[str, ...]) -> None:
+    """Refuse a training configuration whose `counts` (attribute names) are below 1 or whose budget
+    `total_env_steps` is less than one iteration of `frames_per_iteration` (num_envs * num_steps)."""
+    for name in counts:
+        if getattr(args, name) < 1:
+            raise ValueError(f"{name} must be >= 1, got {getattr(args, name)}")
+    if args.total_env_steps < args.frames_per_iteration:
+        raise ValueError(f"total_env_steps={args.total_env_steps} is less than one iteration "
+                         f"(num_envs * num_steps = {args.frames_per_iteration})")

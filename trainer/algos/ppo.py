@@ -46,7 +46,7 @@ from torch import nn
 from marlcc.shared import features
 from marlcc.shared.observation import LAYOUT
 from marlcc.trainer import shapley
-from marlcc.trainer.env_api import StepResult, VecEnv
+from marlcc.trainer.env_api import StepResult, VecEnv, check_rollout_budget
 from marlcc.trainer.sim import controllers
 from marlcc.trainer.sim.controllers import ControllerConfig
 
@@ -188,13 +188,8 @@ class Args:
             raise ValueError(f"pretrain_controller {self.pretrain_controller!r}: choose cacc, idm or None")
         if self.bc_coef > 0 and self.pretrain_controller is None:
             raise ValueError("bc_coef > 0 regularizes towards the pretrain controller: set pretrain_controller")
-        for name in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "total_env_steps",
-                     "noise_hold_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.total_env_steps < self.frames_per_iteration:
-            raise ValueError(f"total_env_steps={self.total_env_steps} is less than one iteration "
-                             f"(num_envs * num_steps = {self.frames_per_iteration})")
+        check_rollout_budget(self, ("num_envs", "num_steps", "num_minibatches", "update_epochs", "total_env_steps",
+                                    "noise_hold_steps"))
 
     @property
     def frames_per_iteration(self) -> int:

@@ -77,12 +77,9 @@ class BaselineArgs:
             raise ValueError(f"algorithm {self.algorithm!r}: choose one of {ALGORITHMS}")
         if self.reward not in ("", "team", "local"):
             raise ValueError(f"reward {self.reward!r}: choose team or local")
-        for name in ("num_envs", "num_steps", "update_epochs", "num_minibatches", "total_env_steps"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.total_env_steps < self.frames_per_iteration:
-            raise ValueError(f"total_env_steps={self.total_env_steps} is less than one iteration "
-                             f"(num_envs * num_steps = {self.frames_per_iteration})")
+        from marlcc.trainer.env_api import check_rollout_budget
+
+        check_rollout_budget(self, ("num_envs", "num_steps", "update_epochs", "num_minibatches", "total_env_steps"))
 
     @property
     def frames_per_iteration(self) -> int:

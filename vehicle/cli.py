@@ -5,12 +5,15 @@
     marlcc-vehicle probe /dev/ttyUSB0 --device imu   print live parsed readings of one device
     marlcc-vehicle replay logs/car3-....mcap         re-run estimator and controller on a log, report differences
     marlcc-vehicle keys --out car3.key --id 3        create a car's signing key, print its roster line
+    marlcc-vehicle install-service --id 3 --config /home/pi/car.toml --user pi
+                                                     write the systemd unit that runs this car at boot
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -22,6 +25,7 @@ COMMANDS = {
     "probe": "print live parsed readings of one serial device (bench work on a real car)",
     "replay": "re-run estimator and controller on a recorded log and report differences",
     "keys": "create a car's Ed25519 signing key file and print its public key as a roster line",
+    "install-service": "write the systemd unit (Type=notify, watchdog, restart on failure) that runs this car",
 }
 DEFAULT_CONFIG = "car.toml"
 
@@ -32,8 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Runtime of one connected car: reads ultrasonic and IMU devices over serial, fuses them "
         "in a UKF, exchanges beliefs with peers over Zenoh, runs the ONNX policy and drives the motor "
         "controller through feedback linearization and a safety guard.",
-        epilog="commands:\n" + "\n".join(f"  {k:<8} {v}" for k, v in COMMANDS.items())
-        + "\n\n`marlcc-vehicle probe --help`, `replay --help` and `keys --help` give their options.",
+        epilog="commands:\n" + "\n".join(f"  {k:<16} {v}" for k, v in COMMANDS.items())
+        + "\n\n`marlcc-vehicle probe --help`, `replay --help`, `keys --help` and `install-service --help` give "
+        "their options.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("command", nargs="?", choices=["run"], default="run", help="run (default)")
@@ -73,6 +78,23 @@ def keys_parser() -> argparse.ArgumentParser:
         "in the fleet's roster file (security.roster) on every car.")
     p.add_argument("--out", required=True, help="key file to create (PEM, PKCS #8)")
     p.add_argument("--id", type=int, required=True, help="the car's id (the roster line's key)")
+    return p
+
+
+def install_service_parser() -> argparse.ArgumentParser:
+    from marlcc.vehicle.service import DEFAULT_UNIT_DIR, DEFAULT_WATCHDOG_S
+
+    p = argparse.ArgumentParser(
+        prog="marlcc-vehicle install-service", description=COMMANDS["install-service"],
+        epilog="ExecStart is this environment's marlcc-vehicle script with --id and the config's absolute path; "
+        "the working directory is the config's folder. An existing unit file is kept unless --force.")
+    p.add_argument("--id", type=int, required=True, help="the car's id")
+    p.add_argument("--config", default=DEFAULT_CONFIG, help=f"the car's TOML config (default ./{DEFAULT_CONFIG})")
+    p.add_argument("--user", default=None, help="run as this user, in group dialout (default: root)")
+    p.add_argument("--out", default=str(DEFAULT_UNIT_DIR), help=f"folder of the unit file (default {DEFAULT_UNIT_DIR})")
+    p.add_argument("--watchdog-s", type=float, default=DEFAULT_WATCHDOG_S,
+                   help=f"WatchdogSec: restart the car when its loop stalls this long (default {DEFAULT_WATCHDOG_S:g})")
+    p.add_argument("--force", action="store_true", help="overwrite an existing unit file")
     return p
 
 
@@ -132,9 +154,10 @@ def run(args: argparse.Namespace) -> int:
     from marlcc.vehicle.config import ConfigError
     from marlcc.vehicle.policy import PolicyError
     from marlcc.vehicle.runtime import Runtime
+    from marlcc.vehicle.service import Notifier
 
     try:
-        runtime = Runtime(cfg, args.log)
+        runtime = Runtime(cfg, args.log, Notifier.from_environment())
     except PolicyError as exc:
         print(f"marlcc-vehicle: {exc}", file=sys.stderr)
         return 2
@@ -240,6 +263,41 @@ def keys(argv: list[str]) -> int:
     return 0
 
 
+def install_service(argv: list[str]) -> int:
+    args = install_service_parser().parse_args(argv)
+    from marlcc.vehicle.config import ConfigError, load_config
+    from marlcc.vehicle.service import DEFAULT_UNIT_DIR, ServiceSpec, render_unit, unit_name
+
+    name = "marlcc-vehicle install-service"
+    config = Path(os.path.abspath(args.config))
+    executable = Path(os.path.abspath(sys.executable)).parent / "marlcc-vehicle"  # the venv's, not its python's target
+    try:
+        load_config(config, car_id=args.id)
+        text = render_unit(ServiceSpec(args.id, executable, config, args.user, args.watchdog_s))
+    except (ConfigError, ValueError) as exc:
+        print(f"{name}: {exc}", file=sys.stderr)
+        return 2
+    if not os.access(executable, os.X_OK):
+        print(f"{name}: {executable} is not there: install marlcc into this environment first", file=sys.stderr)
+        return 2
+    path = Path(args.out) / unit_name(args.id)
+    try:
+        with path.open("w" if args.force else "x") as f:
+            f.write(text)
+    except FileExistsError:
+        print(f"{name}: {path} exists: kept (--force overwrites it)", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"{name}: cannot write {path}: {exc} (sudo, or --out DIR)", file=sys.stderr)
+        return 2
+    print(f"wrote {path}")
+    if path.parent.resolve() != DEFAULT_UNIT_DIR:
+        print(f"  sudo cp {path} {DEFAULT_UNIT_DIR}/")
+    print(f"  sudo systemctl daemon-reload && sudo systemctl enable --now {path.name}")
+    print(f"  journalctl -u {path.name} -f")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -249,6 +307,8 @@ def main(argv: list[str] | None = None) -> int:
         return replay(argv[1:])
     if argv and argv[0] == "keys":
         return keys(argv[1:])
+    if argv and argv[0] == "install-service":
+        return install_service(argv[1:])
     args = build_parser().parse_args(argv)
     if args.verbose:
         logging.getLogger().setLevel(logging.DEBUG)

@@ -32,6 +32,7 @@ from marlcc.vehicle.policy import OnnxPolicy
 from marlcc.vehicle.ratekeeper import RateKeeper, Tick
 from marlcc.vehicle.recorder import Recorder, dumps
 from marlcc.vehicle.safety import GuardedCommand, neutral_command
+from marlcc.vehicle.service import Notifier
 
 log = logging.getLogger("marlcc.vehicle")
 FRONT_JUMP_M = 0.3
@@ -173,8 +174,10 @@ class Devices:
 
 
 class Runtime:
-    def __init__(self, cfg: CarConfig, log_path: str | Path | None = None) -> None:
+    def __init__(self, cfg: CarConfig, log_path: str | Path | None = None, notifier: Notifier | None = None) -> None:
         self.cfg = cfg
+        self.notifier = notifier or Notifier(None)
+        """systemd's view of the loop (`vehicle/service.py`); the default sends nothing."""
         self.policy = (OnnxPolicy(cfg.policy.path, cfg.policy.lane_keeping_assist, cfg.cacc)
                        if cfg.policy.controller == "policy" else None)
         self.brain = CarBrain(cfg, self.policy)
@@ -218,6 +221,7 @@ class Runtime:
 
     def close(self) -> None:
         """Neutral to the motor, close the log and the link, stop the readers (safe to call twice)."""
+        self.notifier.stopping()
         now = self.rate.now()
         self.devices.motor.neutral(now)
         self.last_command = neutral_command()
@@ -254,6 +258,9 @@ class Runtime:
         self.record(t, sample, peers, decision, command)
         w.lap("record")
         self.last_stages = dict(w.laps)
+        if command.state != "starting":  # every device judged, healthy or not: the car is up (and guarded)
+            self.notifier.ready()
+        self.notifier.alive(t.now_s)
         return command
 
     def exchange(self, t: Tick) -> list[belief_codec.Belief]:

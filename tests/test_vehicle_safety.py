@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 import serial
 
+from marlcc.shared import estimation
 from marlcc.shared.model import TOY_CAR
+from marlcc.shared.track import wrap_s
 from marlcc.vehicle.brain import CarBrain, Sample
 from marlcc.vehicle.config import SafetySection, from_dict
 from marlcc.vehicle.drivers.serial_port import SerialWriter
@@ -320,6 +322,38 @@ def test_a_gyro_offset_makes_the_estimator_inconsistent_within_about_a_second():
     assert ticks <= 25, ticks
 
 
+def start_from_standstill(motor_works: bool, seconds: float = 4.0) -> tuple[CarBrain, int]:
+    """A car standing on the straight is told to go: the command ramps to 0.6 m/s at 1 m/s^2 (as the guard
+    ramps it). The IMU (turn-on bias 0.02 m/s^2, noise 0.05) reads the acceleration of the true car: a first
+    order lag to the command, or 0 with a dead motor. Returns the brain and the first tick it was inconsistent
+    (-1: never)."""
+    b = brain()
+    b.estimator.reset(np.array([0.3, 0.0, 0.0, 0.0, 0.0]), np.diag([1e-4, 1e-4, 1e-4, 1e-4, 1e-4]))
+    rng = np.random.default_rng(0)
+    v_true, first = 0.0, -1
+    for tick in range(int(seconds / 0.05)):
+        b.applied = np.array([min(0.6, 0.05 * (tick + 1)), 0.0])
+        accel = (b.applied[0] - v_true) / TOY_CAR.tau_speed_s if motor_works else 0.0
+        v_true += 0.05 * accel
+        b.estimate(0.05, Sample(imu_accel_xy=[accel + 0.02 + rng.normal(0.0, 0.05), 0.0], imu_gyro_z=0.0,
+                                imu_age_s=0.01, ranges_age_s=0.05, device_health=dict(ALL_OK)))
+        if first < 0 and not b.guard_inputs(Sample(device_health=dict(ALL_OK))).estimator_consistent:
+            first = tick
+    return b, first
+
+
+def test_a_dead_motor_at_a_start_from_standstill_makes_the_estimator_inconsistent():
+    """The UKF's IMU model reads the acceleration as (v_cmd - v) / tau, so an IMU reading 0 pulls the believed
+    speed up to the command: tick by tick the IMU then agrees with a belief that drives on while the car stands
+    (a fleet run's car 4 stood for 10 s and its belief ran on until the front beam looked through a wall). The
+    speed the IMU integrates over the last 2 s says otherwise; a working motor stays consistent."""
+    b, first = start_from_standstill(motor_works=False)
+    assert 0 <= first <= 50, first  # within 2.5 s of the start
+    assert b.monitor.suspect_from_m is not None  # the belief's motion since then is suspect
+    _, first = start_from_standstill(motor_works=True, seconds=8.0)
+    assert first == -1
+
+
 # ---------------------------------------------------------------------------------------------- re-localisation
 
 
@@ -357,6 +391,19 @@ def test_a_belief_that_ran_ahead_while_the_estimator_was_inconsistent_is_relocal
     assert abs(b.estimator.mean[0] - 8.4) < 0.08 and b.estimator.std()[0] < 0.06 and abs(b.estimator.mean[2]) < 0.05
     assert not b.monitor.front_implausible() and b.guard_inputs(sample).front_ok
     assert b.estimator.counters.relocalisations == 1
+
+
+@pytest.mark.parametrize("belief_s, offset", [(4.0, -1.5), (9.0, -2.5), (12.5, -3.0)])
+def test_relocalising_along_the_track_keeps_the_world_heading_of_a_car_that_stood(belief_s, offset):
+    """A belief that ran on through a curve while the car stood: moved back, its world heading stays what the
+    gyro kept (its error relative to the lane changes by the lane's turn over the offset, up to ~1 rad here)."""
+    est = brain().estimator
+    est.reset(np.array([belief_s, 0.02, 0.05, 0.0, 0.0]), np.diag([1e-2, 1e-4, 1e-3, 1e-4, 1e-4]))
+    heading_before = float(estimation.world_pose(est.ukf.x, est.arrays)[2])
+    est.relocalise_along(offset, 0.05)
+    x, y, heading = (float(v) for v in estimation.world_pose(est.ukf.x, est.arrays))
+    assert math.isclose(math.remainder(heading - heading_before, 2 * math.pi), 0.0, abs_tol=1e-9)
+    assert est.ukf.x[0] == pytest.approx(wrap_s(est.arrays, belief_s + offset))
 
 
 def test_a_beam_that_sees_through_the_walls_without_an_inconsistency_stays_implausible():

@@ -94,6 +94,8 @@ UNUSABLE = ("high_rate", "byte_rate", "errors", "stuck", "implausible")
 """Beam health states whose readings the estimator does not take (a low rate still gives good readings)."""
 YAW_RESIDUAL_TICKS = 20
 """Ticks over which the IMU's yaw rate and along-track acceleration are held against the command's (1 s at 20 Hz)."""
+SPEED_WINDOW_TICKS = 40
+"""Ticks over which the IMU's integrated along-track acceleration is held against the believed speed (2 s)."""
 RELOCALISE_MOUNTS = ("front", "left", "right")
 """The beams a re-localisation fits: the front one places the car along the track, the side ones check it (the
 crossing's openings); all three are nearly blind to a heading error of a tenth of a radian, the angled ones are
@@ -127,6 +129,8 @@ class SafetyMonitor:
     """IMU yaw rate minus the kinematic yaw rate of the applied command (v * kappa), the last second of ticks."""
     accel_residuals: deque = field(default_factory=lambda: deque(maxlen=YAW_RESIDUAL_TICKS))
     """IMU along-track acceleration minus the one the belief and the command predict, the last second of ticks."""
+    speed_window: deque = field(default_factory=lambda: deque(maxlen=SPEED_WINDOW_TICKS))
+    """(believed speed before the tick, IMU along-track acceleration x dt) of the last ticks with an IMU sample."""
     odometer_m: float = 0.0
     """Along-track distance the belief has moved since start (the sum of |ds| over ticks)."""
     odometer_log: deque = field(default_factory=deque)
@@ -198,12 +202,13 @@ class CarBrain:
         elif mon.time_s - mon.last_actuator_ok_s > lim.actuator_timeout_s:
             self.written = np.zeros(2)  # the Maestro's serial timeout has sent its outputs home
         self.applied = self.written
-        s_before = float(est.mean[0])
+        s_before, v_before = float(est.mean[0]), float(est.mean[3])
         est.predict(dt, self.applied)
         if not sample.actuator_ok:
             est.inflate_speed(lim.actuator_speed_std_mps**2 * dt)
         if sample.imu_accel_xy is not None and sample.imu_gyro_z is not None:
-            mismatch = self._imu_mismatch(sample) | self._yaw_biased(sample)
+            mismatch = (self._imu_mismatch(sample) | self._yaw_biased(sample)
+                        | self._speed_unbacked(sample, dt, v_before))
             result = est.update_imu(np.asarray(sample.imu_accel_xy), sample.imu_gyro_z, self.applied)
             mon.imu_rejects_in_row = mon.imu_rejects_in_row + 1 if result.used == 0 or mismatch else 0
             if mon.imu_rejects_in_row >= lim.imu_reject_ticks:
@@ -212,6 +217,8 @@ class CarBrain:
                 if mon.suspect_from_m is None:  # from before the checks could see it (the 1-s means, 4 ticks)
                     mon.suspect_from_m = mon.odometer_log[0][1] if mon.odometer_log else mon.odometer_m
                 mon.inconsistent_until_s = mon.time_s + lim.inconsistent_hold_s
+        else:
+            mon.speed_window.clear()  # the integral needs every tick's acceleration
         self._observe_repeats(sample)
         ranges = {m: r for m, r in sample.ranges_new.items()
                   if sample.device_health.get(f"ultrasonic.{m}", "ok") not in UNUSABLE and not self.stuck(m)
@@ -249,8 +256,9 @@ class CarBrain:
         """Re-localise a standing car along the track from its ranges (module docstring). The offsets tried
         run from 0 back to the distance the belief moved since it became suspect (plus safety.relocalise_margin_m,
         at most safety.relocalise_max_m),
-        at the belief's heading error on one attempt and aligned with the lane on the next (a car standing in its
-        lane nearly is; a belief that ran on through a curve may be a few tenths of a radian off). One fits when
+        at the belief's world heading on one attempt (a car that stood while its belief ran on did not turn: its
+        heading error is the lane's heading change over the offset, `heading_error_at`) and aligned with the lane
+        on the next (a car standing in its lane nearly is). One fits when
         every usable beam of RELOCALISE_MOUNTS (health, a new reading below the sensor's maximum, the front among
         them) lies within 3 sigma of what the map gives there (sigma: the range noise and
         safety.relocalise_std_m together). The fitting offsets must lie in one place (within 4 x 3 sigma of
@@ -298,6 +306,23 @@ class CarBrain:
         return (abs(sample.imu_accel_xy[0] - accel) > lim.imu_accel_mismatch_mps2
                 or abs(sample.imu_gyro_z - float(pred[2])) > lim.imu_gyro_mismatch_radps
                 or accel_biased)
+
+    def _speed_unbacked(self, sample: Sample, dt: float, v_before: float) -> bool:
+        """The believed speed (predicted, before the IMU update) exceeds by more than
+        safety.imu_speed_mismatch_mps the belief's speed SPEED_WINDOW_TICKS ago plus the IMU's along-track
+        acceleration integrated since, while the command does not pull the speed down: the car is slower than it
+        is told and believed to be (a dead motor at a start: the IMU reads 0 and the UKF's (v_cmd - v) / tau
+        model lets the belief reach the command). One-sided and not while braking: a late tick or a late
+        emulated world stretches the integral either way during a hard brake or a start, never this way when
+        the motor pushes."""
+        window = self.monitor.speed_window
+        window.append((v_before, sample.imu_accel_xy[0] * dt))
+        if len(window) < SPEED_WINDOW_TICKS:
+            return False
+        v = float(self.estimator.mean[3])
+        integrated = window[0][0] + sum(dv for _, dv in window)
+        margin = self.cfg.safety.imu_speed_mismatch_mps
+        return v - integrated > margin and float(self.applied[0]) >= v - 0.5 * margin
 
     def _yaw_biased(self, sample: Sample) -> bool:
         """Over the last second the IMU's yaw rate differs on average from the kinematic yaw rate v * kappa of

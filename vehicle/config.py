@@ -234,6 +234,11 @@ class SafetySection:
     """IMU yaw rate whose mean over 1 s differs from the command's kinematic yaw rate by more counts as rejected."""
     imu_accel_bias_mps2: float = 0.3
     """IMU along-track acceleration whose mean over 1 s differs from the predicted one by more counts as rejected."""
+    imu_speed_mismatch_mps: float = 0.2
+    """The believed speed differs by more from the one the IMU integrates over the last SPEED_WINDOW_TICKS
+    (2 s) from the belief's speed at their start: counts as rejected. The UKF reads the IMU as (v_cmd - v) /
+    tau, so an IMU reading 0 under a dead motor pulls the believed speed up to the command and agrees with it
+    tick by tick; the integral does not (a turn-on bias of 0.02 m/s^2 adds 0.04 m/s over the window)."""
     inconsistent_hold_s: float = 2.0
     """The estimator_inconsistent stop holds this long after the IMU agrees again."""
     zero_speed_after_s: float = 1.0

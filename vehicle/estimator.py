@@ -27,7 +27,7 @@ from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 from marlcc.shared import estimation, sensors
 from marlcc.shared import features as shared_features
 from marlcc.shared.model import VehicleParams
-from marlcc.shared.track import Track, wrap_s
+from marlcc.shared.track import Track, to_world, wrap_s
 from marlcc.shared.xp import wrap_angle
 
 STATE_DIM = 5
@@ -268,20 +268,32 @@ class BeliefEstimator:
 
     def ranges_along(self, offsets_m: np.ndarray, names: list[str], heading_rad: float | None = None) -> np.ndarray:
         """Expected wall ranges [K, B] of mounts `names` from the belief mean moved along the track by each of
-        offsets_m [K] (d kept; e_psi kept or `heading_rad`), against every wall: the offsets may reach past
-        the walls `walls_seen` keeps."""
+        offsets_m [K] (d kept; the world heading kept, `heading_error_at`, or the heading error `heading_rad`),
+        against every wall: the offsets may reach past the walls `walls_seen` keeps."""
         z = np.repeat(self.ukf.x[None, :], len(offsets_m), axis=0)
         z[:, 0] = wrap_s(self.arrays, z[:, 0] + np.asarray(offsets_m, dtype=np.float64))
-        if heading_rad is not None:
-            z[:, 2] = heading_rad
+        z[:, 2] = self.heading_error_at(z[:, 0]) if heading_rad is None else heading_rad
         return estimation.hx_ranges(z, self.arrays, self.walls, tuple(self.mounts[n] for n in names),
                                     self.rays_per_beam)
+
+    def heading_error_at(self, s_m: np.ndarray) -> np.ndarray:
+        """The heading error relative to the lane at along-track positions s_m of a car whose world heading is the
+        belief's: what a belief that ran on along the track while the car stood still (a dead motor: the gyro saw
+        no turn) has at the place the car really is. Keeping the lane-relative error instead would turn the car
+        by the lane's heading change between the two places (a tenth of a radian or more across a curve)."""
+        x = self.ukf.x
+        _, _, here = to_world(self.arrays, x[0], x[1])
+        _, _, there = to_world(self.arrays, np.asarray(s_m, dtype=np.float64), np.full(np.shape(s_m), x[1]))
+        return wrap_angle(x[2] + here - there)
 
     def relocalise_along(self, offset_m: float, std_m: float, heading_rad: float | None = None,
                          heading_std_rad: float = 0.05) -> None:
         """Move the belief along the track by offset_m (and set its heading error to heading_rad, if given) and
         make its along-track std `std_m` (heading std at least heading_std_rad), uncorrelated with the rest:
-        a position found from the ranges, not from the filter's history."""
+        a position found from the ranges, not from the filter's history. Without heading_rad the world heading is
+        kept (`heading_error_at`)."""
+        if heading_rad is None:
+            heading_rad = float(self.heading_error_at(np.array([self.ukf.x[0] + offset_m]))[0])
         self.ukf.x = self.add_x(self.ukf.x, np.array([offset_m, 0.0, 0.0, 0.0, 0.0]))
         P = self.ukf.P.copy()
         moved = [0] if heading_rad is None else [0, 2]

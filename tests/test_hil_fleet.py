@@ -117,13 +117,16 @@ def test_fleet_front_beam_off_and_motor_off_end_in_controlled_stops_without_cont
     """Car 4's Maestro outputs neutral from 10 s to 20 s (its writes still go out: only the IMU can tell), car 2's
     front range finder dies at 30 s. Both stop under control; nobody touches anybody. That car 4 drives on once
     its motor is back is not checked: the re-localisation brings it back in some runs, in others it ends the run
-    in front_fault (a stopped car, safe but not available; README, issue 10)."""
+    in front_fault (a stopped car, safe but not available; README, issue 10). Car 4 often waits at the crossing
+    when its motor dies and is told to start with a dead motor: the IMU's integrated speed must catch that."""
     code, report, log = run_fleet(tmp_path, "--controller", "cacc", "--fault", "4.motor=off@10-20",
                                   "--fault", "2.ultrasonic.front=off@30", drive_s=FAULT_S)
     assert code == 0, log
     assert_no_contact(report, FAULT_S)
     front = report["cars"]["2"]["guard_counts"]
-    assert front["front_degraded"] > 0 and front["front_fault"] > 15 * (FAULT_S - 35)  # crawled, then stopped
+    assert front["front_fault"] > 15 * (FAULT_S - 35)  # stopped within a few seconds of the beam's death
+    # (its crawl before the stop shows as front_degraded only when no brake overrides it: a car already braking
+    # for the queue behind car 4 counts min_gap ticks instead; the crawl itself is tested in test_vehicle_safety)
     assert report["cars"]["2"]["device_health"]["ultrasonic.front"] == "low_rate"
     assert report["cars"]["4"]["guard_counts"]["estimator_inconsistent"] > 0
     assert report["cars"]["4"]["safety"]["inconsistent_events"] >= 1

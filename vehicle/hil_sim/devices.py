@@ -32,8 +32,10 @@ from marlcc.vehicle.drivers import ultrasonic as us_wire
 from marlcc.vehicle.hil_sim.faults import Injector
 from marlcc.vehicle.hil_sim.world import World
 
-BACKLOG_S = 0.25
-"""Unread device output older than this is dropped (a UART with nobody reading loses its bytes)."""
+BACKLOG_S = 1.0
+"""Unread device output older than this is dropped (a UART with nobody reading loses its bytes). Linux's tty
+line discipline buffers 4096 bytes, 1.2 s of the IMU's 3,300 bytes/s, so a runtime that reads late by up to
+about a second loses nothing on a real car; 0.25 s here made a busy host's cars lose IMU frames a real car keeps."""
 MAESTRO_TIMEOUT_S = 0.5
 """The Maestro's serial timeout setting: no valid command for this long -> outputs go home (neutral)."""
 _BITS_PER_BYTE = 10  # 8N1: start + 8 data + stop

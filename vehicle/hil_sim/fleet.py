@@ -89,6 +89,12 @@ class FleetOptions:
     """Seed of the world (parameters, noise) and of the link-fault draws."""
     world_rate_hz: float = 200.0
     """Physics rate of the world."""
+    runtime_niceness: int = 0
+    """The runtimes run this much nicer than the launcher. Above 0 the world (the physics and the devices, which
+    on a real car never wait for the host) keeps time on a host too small for the fleet and the runtimes run
+    late instead, as on a slow car computer. That is the more faithful emulation but not the default: on a host
+    about 4x slower than usual, nice +5 starved the runtimes into a rear-end (a car ticking late drives on its
+    last command), where at 0 a starved world makes its sensors late and the cars stop for them."""
     run_dir: Path = Path("out/fleet-run")
     """Where the cars' configs, logs and recordings go."""
     target_speed_mps: float | None = None
@@ -170,19 +176,25 @@ def motor_calibration(cfg: car_config.CarConfig) -> MotorCalibration:
                             throttle=cfg.calibration.throttle.to_maestro())
 
 
-def _pdeathsig_hook() -> Callable[[], None] | None:
-    """A preexec hook making the child die with SIGTERM when the launcher dies (Linux), or None elsewhere.
+def _child_hook(niceness: int) -> Callable[[], None] | None:
+    """A preexec hook making the child die with SIGTERM when the launcher dies (Linux) and run `niceness` below
+    the launcher's priority, or None where neither applies.
 
-    libc is resolved here in the parent, so the child only calls a function pointer between fork and exec
-    (the runtimes are started before the launcher opens Zenoh, while it has no busy threads).
+    libc is resolved here in the parent, so the child only calls a function pointer and a syscall between fork
+    and exec (the runtimes are started before the launcher opens Zenoh, while it has no busy threads).
     """
     try:
         prctl = ctypes.CDLL("libc.so.6", use_errno=True).prctl
     except OSError:
+        prctl = None
+    if prctl is None and niceness == 0:
         return None
 
     def hook() -> None:
-        prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+        if prctl is not None:
+            prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+        if niceness:
+            os.nice(niceness)
 
     return hook
 
@@ -437,7 +449,7 @@ class Fleet:
             self.motors.append(motor)
             data["devices"]["motor"] = motor.port.path
             car_config.write_config(data, self.run_dir / f"car{car}.toml")
-        hook = _pdeathsig_hook()
+        hook = _child_hook(opts.runtime_niceness)
         for car in range(opts.cars if opts.spawn else 0):
             log = open(self.run_dir / f"car{car}.log", "w")  # noqa: SIM115 (closed in close())
             self._log_files.append(log)
@@ -558,7 +570,10 @@ class Fleet:
                 "errors": dict(table.errors.counts)}
 
     def _play_world(self, clock: _RunClock, elapsed: float, dt: float) -> None:
-        """The world steps due by now (catching up after a late wake-up), each with the devices' I/O."""
+        """The world steps due by now (catching up after a late wake-up), each with the devices' I/O at that
+        step's own time: a late wake-up then sends the frames the devices produced meanwhile (a real IMU does not
+        stop sampling while the host is busy; they wait in the line's buffer), where polling every step at the
+        wake-up's time sent one frame a wake-up and a starved run's cars saw their IMU at half its rate."""
         due = int(elapsed / dt) - clock.steps_done
         if due > MAX_CATCH_UP_STEPS:  # starved for long: drop the backlog rather than run the world fast
             clock.overrun_steps += due - 1
@@ -568,12 +583,13 @@ class Fleet:
             clock.late_ticks += 1
         wall = time.time()
         for _ in range(max(0, due)):
+            t = min(elapsed, (clock.steps_done + 1) * dt)
             for motor in self.motors:
-                motor.poll(elapsed)
+                motor.poll(t)
             self.world.step(dt, wall)
             clock.steps_done += 1
             for dev in (*self.imu, *self.ultrasonic):
-                dev.poll(elapsed)
+                dev.poll(t)
 
     def _supervise(self, clock: _RunClock, now_mono: float, elapsed: float) -> tuple[str, int] | None:
         """Twice a second: messages, process health, readiness, timeouts, the live view; an outcome ends the run."""

@@ -120,7 +120,8 @@ def run_episodes(env: VecEnv, policy: Policy, episodes: int, seed: int, max_step
                  ) -> list[dict[str, Any]]:
     """Run `policy` until `episodes` episodes have finished; one metrics dict per episode.
 
-    Each dict: return (team), steps, collisions (car-steps in collision), the env's `final_*`
+    Each dict: return (team), return_<term> (each reward term's share of it, where the env reports
+    `info["reward_terms"]`: they sum to the return), steps, collisions (car-steps in collision), the env's `final_*`
     summaries, and the trajectory metrics of `trajectory_metrics` where the scenario allows them
     (else `spacing_error_rms_m` from the env's per-step fleet mean `info["spacing_error"]`).
     """
@@ -128,6 +129,7 @@ def run_episodes(env: VecEnv, policy: Policy, episodes: int, seed: int, max_step
     geo = fleet_geometry(env)
     nxt = env.reset(seed=seed)
     ret = np.zeros(E)
+    terms: dict[str, np.ndarray] = {}
     coll = np.zeros(E)
     steps = np.zeros(E, dtype=int)
     truth: list[list[np.ndarray]] = [[] for _ in range(E)]
@@ -137,6 +139,8 @@ def run_episodes(env: VecEnv, policy: Policy, episodes: int, seed: int, max_step
         before = fleet_truth(env) if geo is not None else None
         result = env.step(policy(nxt.obs))
         ret += result.team_reward.double().cpu().numpy()
+        for name, value in result.info.get("reward_terms", {}).items():  # the team's share: mean over the cars
+            terms[name] = terms.get(name, np.zeros(E)) + value.double().mean(-1).cpu().numpy()
         coll += result.info["collisions"].double().cpu().numpy()
         steps += 1
         fleet_spacing = result.info.get("spacing_error")
@@ -147,6 +151,7 @@ def run_episodes(env: VecEnv, policy: Policy, episodes: int, seed: int, max_step
                 spacing[e].append(float(fleet_spacing[e]))
         for e in torch.nonzero(result.done).flatten().tolist():
             ep: dict[str, Any] = {"return": float(ret[e]), "steps": int(steps[e]), "collisions": float(coll[e])}
+            ep.update({f"return_{name}": float(t[e]) for name, t in terms.items()})
             ep.update({k: float(v[e]) for k, v in result.info.items()
                        if k.startswith("final_") and torch.is_tensor(v) and v.dim() == 1})
             if geo is not None and truth[e]:
@@ -155,6 +160,8 @@ def run_episodes(env: VecEnv, policy: Policy, episodes: int, seed: int, max_step
                 ep["spacing_error_rms_m"] = float(metrics.rms(np.array(spacing[e])))
             finished.append(ep)
             ret[e], coll[e], steps[e], truth[e], spacing[e] = 0.0, 0.0, 0, [], []
+            for t in terms.values():
+                t[e] = 0.0
             if len(finished) >= episodes:
                 return finished
         nxt = result
@@ -224,5 +231,10 @@ def format_report(report: dict[str, Any]) -> str:
                          f"min {s['min']:10.4g}  max {s['max']:10.4g}")
         else:
             lines.append(f"  {key:<27} n/a")
+    shares = {k.removeprefix("return_"): v["mean"] for k, v in agg.items()
+              if k.startswith("return_") and isinstance(v, dict) and v.get("mean") is not None}
+    if shares:
+        lines.append("  return by reward term (mean): "
+                     + ", ".join(f"{name} {value:+.1f}" for name, value in shares.items()))
     return "\n".join(lines)
 

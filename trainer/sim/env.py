@@ -297,6 +297,7 @@ class FleetEnv:
         terminated = ev["collided"].any(-1) if self.config.terminate_on_collision else torch.zeros_like(truncated)
         done = truncated | terminated
         info["private_cost"] = ev["private"]
+        info["reward_terms"] = ev["terms"]
         info["terminated"] = terminated
         info["truncated"] = truncated & ~terminated
         if bool(done.any()):  # the true last observation, before the reset replaces it (bootstrap on truncation)

@@ -78,7 +78,7 @@ def step_rewards(z_prev: torch.Tensor, z_next: torch.Tensor, accel_prev: torch.T
                  ctx: Context, routes: RouteMap, c: RewardConsts, w: RewardWeights,
                  pose: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None):
     """(reward [..., N], events) for z_next [..., N, 5]; events: accel, collided [..., N] bool, private (jerk +
-    fuel cost, included in the reward), components.
+    fuel cost, included in the reward), terms (name -> its signed, weighted share of the reward; they sum to it).
 
     `pose`: the world (x, y, heading) of z_next if the caller has it (coalitions select it per agent).
     """
@@ -119,11 +119,19 @@ def step_rewards(z_prev: torch.Tensor, z_next: torch.Tensor, accel_prev: torch.T
                            torch.zeros_like(partner_dist))
     j_safe = safe + crossing
 
-    track = ((v - c.target_speed_mps) / c.target_speed_mps) ** 2
-    private = w.jerk * (jerk / c.jerk_scale_mps3) ** 2 + w.fuel * features.fuel_rate(v, accel, c.target_speed_mps)
-    reward = (-w.track * track - w.space * spacing - private - w.safe * j_safe
-              - w.collision * collided.float() + w.progress * ds / (c.target_speed_mps * c.dt_s))
+    terms = {
+        "track": -w.track * ((v - c.target_speed_mps) / c.target_speed_mps) ** 2,
+        "spacing": -w.space * spacing,
+        "jerk": -w.jerk * (jerk / c.jerk_scale_mps3) ** 2,
+        "fuel": -w.fuel * features.fuel_rate(v, accel, c.target_speed_mps),
+        "headway": -w.safe * safe,
+        "crossing": -w.safe * crossing,
+        "collision": -w.collision * collided.float(),
+        "progress": w.progress * ds / (c.target_speed_mps * c.dt_s),
+    }
+    reward = sum(terms.values())
+    private = -(terms["jerk"] + terms["fuel"])
     events = {"accel": accel, "collided": collided, "car_contact": contact, "wall_contact": wall, "private": private,
-              "j_safe": j_safe, "gap": gap, "spacing_error": features.spacing_error(gap, v, c.standstill_m,
-                                                                                    c.time_headway_s)}
+              "j_safe": j_safe, "gap": gap, "terms": terms,
+              "spacing_error": features.spacing_error(gap, v, c.standstill_m, c.time_headway_s)}
     return reward, events

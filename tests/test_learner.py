@@ -348,6 +348,15 @@ def test_trajectory_metrics_on_a_hand_made_platoon():
 
 
 @pytest.mark.slow
+def test_the_best_validation_of_a_resumed_run_counts_only_collision_free_evaluations(tmp_path):
+    from marlcc.trainer import cli
+
+    path = tmp_path / "progress.csv"
+    path.write_text("iteration,eval_return,eval_collision_free\n1,,\n2,150.5,8\n3,170.0,7\n4,160.0,8\n")
+    assert cli.best_validation(path, 8) == 160.0  # 170 had a collision
+    assert cli.best_validation(path, 16) == -math.inf
+
+
 def test_cli_train_resume_export_evaluate(tmp_path, capsys):
     """The whole `marlcc-train` path on the real simulator, tiny: train, resume, export, evaluate the ONNX."""
     import csv
@@ -367,6 +376,7 @@ def test_cli_train_resume_export_evaluate(tmp_path, capsys):
     rows = list(csv.DictReader((run / "progress.csv").open()))
     assert [int(r["iteration"]) for r in rows] == [1, 2] and int(rows[-1]["global_step"]) == 128
     assert rows[0]["eval_return"] == "" and float(rows[1]["eval_return"]) != 0.0  # evaluated after resuming
+    assert (run / "checkpoint_best.pt").exists() == (rows[1]["eval_collision_free"] == "2")
     png = tmp_path / "curves.png"
     assert cli.main(["plot", str(run / "progress.csv"), "--metric", "eval_return", "--out", str(png),
                      "--reference", "testbed:CACC=1.5"]) == 0 and png.stat().st_size > 0

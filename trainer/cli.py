@@ -119,7 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="also keep every checkpoint as checkpoint_it<N>.pt (to evaluate earlier policies)")
     train.add_argument("--eval-every", type=int, default=0, metavar="ITERATIONS",
                        help="evaluate the deterministic policy every this many iterations (0: never) on "
-                            "--eval-episodes episodes at --eval-seed: eval_return, eval_collision_free in the CSV")
+                            "--eval-episodes episodes at --eval-seed: eval_return, eval_collision_free in the CSV; "
+                            "the best collision-free evaluation so far is kept as checkpoint_best.pt")
     train.add_argument("--eval-episodes", type=int, default=8, help="episodes of each periodic evaluation")
     train.add_argument("--eval-seed", type=int, default=500,
                        help="seed of the periodic evaluation (a validation seed: keep it apart from the final one)")
@@ -190,6 +191,16 @@ def _csv_row(stats: dict[str, float], wall_s: float) -> dict[str, Any]:
     return row
 
 
+def best_validation(csv_path: pathlib.Path, episodes: int) -> float:
+    """The best eval_return of a run's CSV among evaluations with every one of `episodes` episodes
+    collision-free (-inf if none): what checkpoint_best.pt holds, when a run is resumed."""
+    with csv_path.open(newline="") as fh:
+        scores = [float(r["eval_return"]) for r in csv.DictReader(fh)
+                  if r.get("eval_return") and r.get("eval_collision_free")
+                  and float(r["eval_collision_free"]) == episodes]
+    return max(scores, default=-math.inf)
+
+
 def _raise_interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
 
@@ -256,13 +267,16 @@ def cmd_train(ns: argparse.Namespace, out: TextIO = sys.stderr) -> int:
         agg = evaluate.aggregate(episodes)
         return {"eval_return": agg["return"]["mean"], "eval_collision_free": agg["collision_free_episodes"]}
 
-    def save() -> None:
+    def save(path: pathlib.Path = ckpt_path) -> None:
         state = learner.state_dict()
         state["wall_s"] = wall_offset + time.monotonic() - start
-        torch.save(state, ckpt_path.with_suffix(".tmp"))
-        ckpt_path.with_suffix(".tmp").replace(ckpt_path)
-        if ns.keep_checkpoints:
+        torch.save(state, path.with_suffix(".tmp"))
+        path.with_suffix(".tmp").replace(path)
+        if ns.keep_checkpoints and path == ckpt_path:
             torch.save(state, run_dir / f"checkpoint_it{learner.iteration}.pt")
+
+    best_path = run_dir / "checkpoint_best.pt"
+    best = best_validation(csv_path, ns.eval_episodes) if not new_csv else -math.inf
 
     with csv_path.open("w" if new_csv else "a", newline="") as fh:
         log = csv.DictWriter(fh, fieldnames=CSV_FIELDS)
@@ -278,6 +292,9 @@ def cmd_train(ns: argparse.Namespace, out: TextIO = sys.stderr) -> int:
                 break
             if eval_env is not None and learner.iteration % ns.eval_every == 0:
                 stats.update(periodic_evaluation())
+                if stats["eval_collision_free"] == ns.eval_episodes and stats["eval_return"] > best:
+                    best = stats["eval_return"]
+                    save(best_path)  # selection on the validation seed: report on another one
             wall = wall_offset + time.monotonic() - start
             log.writerow(_csv_row(stats, wall))
             fh.flush()

@@ -292,9 +292,12 @@ def test_a_hostile_peer_cannot_steer_a_car_and_the_check_would_catch_one_that_co
     try:
         for i, car in enumerate(world.cars):
             # Every hostile message must reach the checks to be counted by its reason: the per-key burst cap
-            # (9 of them a round land on car 2's key; two rounds in one slow tick would pass 16) is lifted here.
+            # (9 of them a round land on car 2's key; two rounds in one slow tick would pass 16) and the
+            # per-tick budget of signature checks (6 a round: five late rounds in one tick on a slow host pass
+            # 32, and the rest count as "flood") are lifted here (the caps have their own tests in this file).
             cfg = world.config(car, car={"fleet": FLEET}, zenoh={"listen": [ports[i]], "connect": ports[:i]},
-                               record={"enabled": False}, peers={"max_messages_per_key": 10**6})
+                               record={"enabled": False},
+                               peers={"max_messages_per_key": 10**6, "max_verifications_per_tick": 10**6})
             rt = Runtime(cfg).open()
             runtimes.append(rt)
             threads.append(threading.Thread(target=rt.run, daemon=True))

@@ -128,8 +128,11 @@ class Args:
     safety_layer: bool = True
     """cap the along-track action by the headway barrier (`SafetyLayer`, in training and in the exported model);
     only on envs that build observations with the shared layout"""
-    safety_headway_s: float = 0.3
-    """time headway T of the safety layer's barrier (J_safe's minimum headway; CACC keeps 0.6 s)"""
+    safety_headway_s: float = 0.6
+    """time headway T of the safety layer's barrier (0.6: CACC's spacing headway). At 0.3 (J_safe's minimum
+    headway) the testbed learner drove faster than CACC but followed close and paid the spacing and J_safe terms
+    (-39 and -28 a run); at 0.6 the same seed's validation peak went from 143-169 to 185, seeds 3 and 4
+    reached 184 and 196 (CACC 167; README, issue 9)"""
     safety_rate_per_s: float = 2.0
     """how fast the barrier may be approached (its class-K gain, 1/s)"""
     safety_lane_margin_m: float = 0.03

@@ -292,12 +292,14 @@ def test_a_hostile_peer_cannot_steer_a_car_and_the_check_would_catch_one_that_co
     try:
         for i, car in enumerate(world.cars):
             # Every hostile message must reach the checks to be counted by its reason: the per-key burst cap
-            # (9 of them a round land on car 2's key; two rounds in one slow tick would pass 16) and the
-            # per-tick budget of signature checks (6 a round: five late rounds in one tick on a slow host pass
-            # 32, and the rest count as "flood") are lifted here (the caps have their own tests in this file).
+            # (9 of them a round land on car 2's key; two rounds in one slow tick would pass 16) and the inbox's
+            # 256 messages (a tick a second late on a slow host holds 20 rounds: the oldest were pushed out
+            # uncounted) are lifted here. The per-tick budget of signature checks stays (it bounds the tick:
+            # lifted, a slow host's car wrote its motor late under the flood): what it refuses counts as
+            # "flood", checked below.
             cfg = world.config(car, car={"fleet": FLEET}, zenoh={"listen": [ports[i]], "connect": ports[:i]},
                                record={"enabled": False},
-                               peers={"max_messages_per_key": 10**6, "max_verifications_per_tick": 10**6})
+                               peers={"max_messages_per_key": 10**6, "buffer_size": 10**5})
             rt = Runtime(cfg).open()
             runtimes.append(rt)
             threads.append(threading.Thread(target=rt.run, daemon=True))
@@ -344,12 +346,20 @@ def test_a_hostile_peer_cannot_steer_a_car_and_the_check_would_catch_one_that_co
             gaps.append(first.brain.ahead.gap_m)
             states.append(first.last_command.state)
             time.sleep(0.05)
-        expected = {"unsigned": 40, "unknown_key": 40, "wrong_key": 40, "bad_signature": 40, "bad_key": 80,
-                    "malformed": 80, "oversize": 40}
-        # Car 2 ignores everything on its own key, and counts what came on the others.
-        assert wait_for(lambda: all(first.table.drops[r] - before[0][r] >= n for r, n in expected.items())
+        expected = {"unsigned": 40, "unknown_key": 40, "wrong_key": 40, "bad_key": 80, "malformed": 80,
+                    "oversize": 40}
+
+        def dropped(reason: str) -> int:
+            return first.table.drops[reason] - before[0][reason]
+
+        # Car 2 ignores everything on its own key, and counts what came on the others. The 40 wrongly signed
+        # ones are refused by their signature, or unchecked once a tick's budget of checks is spent (a tick that
+        # came late on a slow host holds several rounds): bad_signature or flood, never accepted.
+        assert wait_for(lambda: all(dropped(r) >= n for r, n in expected.items())
+                        and dropped("bad_signature") > 0 and dropped("bad_signature") + dropped("flood") >= 40
                         and second.table.drops["bad_key"] - before[1]["bad_key"] >= 80, 5.0), \
-            (first.table.drops, second.table.drops)
+            ({r: dropped(r) for r in (*expected, "bad_signature", "flood", "burst")},
+             second.table.drops["bad_key"] - before[1]["bad_key"])
         assert first.table.drops["replayed"] > before[0]["replayed"]
         assert first.table.drops["error"] == 0 and not first.table.errors.counts
         assert first.table.peers[2].latest.seq < 10**6 and first.table.peers[2].accepted > accepted_before + 20

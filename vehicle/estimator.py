@@ -296,14 +296,11 @@ class BeliefEstimator:
             heading_rad = float(self.heading_error_at(np.array([self.ukf.x[0] + offset_m]))[0])
         self.ukf.x = self.add_x(self.ukf.x, np.array([offset_m, 0.0, 0.0, 0.0, 0.0]))
         P = self.ukf.P.copy()
-        moved = [0] if heading_rad is None else [0, 2]
-        variances = [std_m * std_m, max(P[2, 2], heading_std_rad * heading_std_rad)]
-        for i, var in zip(moved, variances, strict=False):
+        for i, var in ((0, std_m * std_m), (2, max(P[2, 2], heading_std_rad * heading_std_rad))):
             P[i, :] = 0.0
             P[:, i] = 0.0
             P[i, i] = var
-        if heading_rad is not None:
-            self.ukf.x[2] = wrap_angle(heading_rad)
+        self.ukf.x[2] = wrap_angle(heading_rad)
         self.ukf.P = P
         self._repair()
         self._fresh_sigmas = None

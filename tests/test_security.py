@@ -313,10 +313,13 @@ def test_a_hostile_peer_cannot_steer_a_car_and_the_check_would_catch_one_that_co
         tap = attacker.declare_subscriber(key(2), lambda sample: captured.append(sample.payload.to_bytes()))
         assert wait_for(lambda: captured, 5.0)
         stolen = keys.Signer(2, FLEET, keys.read_private_key(world.security(FLEET, 2)["key_file"]))
-        # The attacker must be connected to both cars before the counted flood: probe until both count a bad key.
+        # The attacker must be connected to both cars before the counted flood: probe, on every key the flood
+        # uses that no car publishes on, until both cars count a bad key for each probe round.
+        odd_keys = [f"marlcc/{FLEET}/car/{c}/belief" for c in ("x", "²", "٢")]
         probes = [dict(rt.table.drops) for rt in runtimes]
-        assert wait_for(lambda: (attacker.put(f"marlcc/{FLEET}/car/x/belief", b""), all(
-            rt.table.drops["bad_key"] > probes[i]["bad_key"] for i, rt in enumerate(runtimes)))[1], 5.0)
+        assert wait_for(lambda: ([attacker.put(k, b"") for k in odd_keys], all(
+            rt.table.drops["bad_key"] >= probes[i]["bad_key"] + len(odd_keys) for i, rt in enumerate(runtimes)))[1],
+            5.0)
 
         def phantom(seq: int, signer_id: int = 2) -> belief.Belief:
             own = first.brain.estimator.mean

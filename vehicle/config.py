@@ -101,6 +101,10 @@ class LoopSection:
     """Control loop rate."""
     status_period_s: float = 1.0
     """Period of the JSON status publication (shared.topics.STATUS)."""
+    clock_file: str = ""
+    """Empty on a real car (the host's clocks). In the emulator, the world's emulated clock
+    (`vehicle/simclock.py`, written by `marlcc-hil fleet --time lockstep`): every time the runtime reads
+    (deadlines, sleeps, serial arrival stamps, belief and status stamps) then comes from it."""
 
 
 @dataclass

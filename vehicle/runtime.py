@@ -13,6 +13,7 @@ import math
 import secrets
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -33,6 +34,7 @@ from marlcc.vehicle.ratekeeper import RateKeeper, Tick
 from marlcc.vehicle.recorder import Recorder, dumps
 from marlcc.vehicle.safety import GuardedCommand, neutral_command
 from marlcc.vehicle.service import Notifier
+from marlcc.vehicle.simclock import ClockReader, host_clocks
 
 log = logging.getLogger("marlcc.vehicle")
 FRONT_JUMP_M = 0.3
@@ -66,10 +68,10 @@ class Stopwatch:
 class Devices:
     """The car's serial devices: IMU and range finders read in their threads, the Maestro written."""
 
-    def __init__(self, cfg: CarConfig) -> None:
+    def __init__(self, cfg: CarConfig, clock: Callable[[], float] = time.monotonic) -> None:
         d = cfg.devices
-        self.imu = imu.ImuPort(d.imu, d.imu_baud, d.reconnect_s)
-        self.ranges = {m: ultrasonic.UltrasonicPort(p, d.ultrasonic_baud, d.reconnect_s)
+        self.imu = imu.ImuPort(d.imu, d.imu_baud, d.reconnect_s, clock)
+        self.ranges = {m: ultrasonic.UltrasonicPort(p, d.ultrasonic_baud, d.reconnect_s, clock)
                        for m, p in d.ultrasonic.items()}
         self.motor = maestro.MaestroPort(d.motor, cfg.calibration.steering.to_maestro(),
                                          cfg.calibration.throttle.to_maestro(), d.motor_baud, d.reconnect_s)
@@ -181,7 +183,14 @@ class Runtime:
         self.policy = (OnnxPolicy(cfg.policy.path, cfg.policy.lane_keeping_assist, cfg.cacc)
                        if cfg.policy.controller == "policy" else None)
         self.brain = CarBrain(cfg, self.policy)
-        self.devices = Devices(cfg)
+        self.stop_event = threading.Event()
+        self.emulated_clock = (ClockReader(cfg.loop.clock_file, interrupt=self.stop_event.is_set)
+                               if cfg.loop.clock_file else None)
+        """The HIL world's clock when the config names one (`vehicle/simclock.py`), else None (the host's)."""
+        monotonic, self.wall, sleep = (
+            (self.emulated_clock.monotonic, self.emulated_clock.wall, self.emulated_clock.sleep)
+            if self.emulated_clock else host_clocks())
+        self.devices = Devices(cfg, monotonic)
         p = cfg.peers
         self.security = load_security(cfg)
         self.table = PeerTable(cfg.car.fleet, cfg.car.id, cfg.car.path_id, p.stale_after_s, p.alive_after_s,
@@ -189,10 +198,9 @@ class Runtime:
         self.emulator = LinkEmulator(p.inject_delay_s, p.inject_delay_jitter_s, p.inject_loss, p.inject_seed)
         self.link: PeerLink | None = None
         self.health = InputHealth({"imu": cfg.safety.imu_stale_s, "ranges": cfg.safety.ranges_stale_s})
-        self.rate = RateKeeper(cfg.loop.rate_hz)
+        self.rate = RateKeeper(cfg.loop.rate_hz, monotonic, self.wall, sleep)
         self.recorder: Recorder | None = None
         self._log_path = log_path
-        self.stop_event = threading.Event()
         self.seq = 0
         self.epoch = secrets.randbits(32)
         """Boot epoch in every belief: a restarted car starts its sequence numbers again under a new one."""
@@ -216,7 +224,7 @@ class Runtime:
                 f"car{cfg.car.id}-{datetime.now(UTC).strftime('%Y%m%dT%H%M%S')}.mcap")
             self.recorder = Recorder(path, cfg.record.flush_period_s)
             meta = self.policy.metadata if self.policy else None
-            self.recorder.write("/config", time.time(), {"config": cfg.to_dict(), "policy_metadata": meta})
+            self.recorder.write("/config", self.wall(), {"config": cfg.to_dict(), "policy_metadata": meta})
         return self
 
     def close(self) -> None:
@@ -226,7 +234,7 @@ class Runtime:
         self.devices.motor.neutral(now)
         self.last_command = neutral_command()
         if self.recorder is not None:
-            self.recorder.write("/event", time.time(), {"event": "stop", "ticks": self.rate.index})
+            self.recorder.write("/event", self.wall(), {"event": "stop", "ticks": self.rate.index})
             self.recorder.close()
             self.recorder = None
         if self.link is not None:

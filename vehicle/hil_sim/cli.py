@@ -28,6 +28,10 @@ def _add_run_arguments(p: argparse.ArgumentParser, spawn: bool) -> None:
     p.add_argument("--target-speed", type=float, help="cruise speed of every car, m/s (default: the runtime's)")
     p.add_argument("--seed", type=int, default=0, help="world seed: parameters, noise, dropouts (default 0)")
     p.add_argument("--world-rate", type=float, default=200.0, help="physics rate, Hz (default 200)")
+    p.add_argument("--time", choices=("lockstep", "real"), default="lockstep",
+                   help="lockstep: the runtimes keep the world's emulated clock and the world waits for a car that "
+                        "has not ticked, so a host too small for the fleet runs it slower than real time; real: "
+                        "the host's real time, steps the world cannot keep up with are dropped (default lockstep)")
     p.add_argument("--runtime-niceness", type=int, default=0,
                    help="run the car runtimes this much nicer than the world (default 0: equal); above 0, on a "
                         "host too small for the fleet the cars run late, not the emulated physics and sensors")
@@ -70,7 +74,7 @@ def options_from_args(args: argparse.Namespace) -> FleetOptions:
     return FleetOptions(
         cars=args.cars, duration_s=args.duration, controller=controller, policy_path=args.policy,
         faults=tuple(fault_list), seed=args.seed, world_rate_hz=args.world_rate,
-        runtime_niceness=args.runtime_niceness, run_dir=args.run_dir,
+        time_mode=args.time, runtime_niceness=args.runtime_niceness, run_dir=args.run_dir,
         target_speed_mps=args.target_speed, startup_timeout_s=args.startup_timeout,
         record=not args.no_record, spawn=args.command == "fleet", tls=args.tls,
     )

@@ -203,6 +203,8 @@ class MotorEmulator:
         self.output = np.zeros(2)
         """What the controller outputs now (after faults and the timeout)."""
         self.last_command_s: float | None = None
+        self.last_bytes_s: float | None = None
+        """World time of the latest bytes from the car, before any fault (lockstep: the car's loop is ticking)."""
         self.commands = 0
         self.unknown_channel = 0
         self.timeouts = 0
@@ -212,6 +214,8 @@ class MotorEmulator:
 
     def poll(self, now: float) -> None:
         data = self.port.read()
+        if data:
+            self.last_bytes_s = now
         if data and not self.injector.outage(now):
             for channel, target in self.parser.feed(self.injector.corrupt(now, data)):
                 self._apply(now, channel, target)

@@ -62,13 +62,23 @@ from marlcc.vehicle.peers import (
     common_name,
     zenoh_config,
 )
+from marlcc.vehicle.simclock import ClockWriter
 
 DEFAULT_POLICY = "models/testbed.onnx"
 EXIT_OK, EXIT_COLLISION, EXIT_NOT_ANSWERING, EXIT_STARTUP, EXIT_INTERRUPTED = 0, 3, 4, 5, 130
 _PR_SET_PDEATHSIG = 1
 MAX_CATCH_UP_STEPS = 50
-"""A launcher starved for up to this many world periods catches up (world time keeps up with the runtimes'
-wall clocks); beyond it the backlog is dropped and counted as overrun steps."""
+"""--time real: a launcher starved for up to this many world periods catches up (world time keeps up with the
+runtimes' wall clocks); beyond it the backlog is dropped and counted as overrun steps."""
+TIME_MODES = ("lockstep", "real")
+LOCKSTEP_GATE_PERIODS = 1.5
+"""--time lockstep: the world steps to t only while every driving car's latest Maestro bytes are at most this
+many control periods older than t, so a car's tick starts at most about half a period late in emulated time."""
+LOCKSTEP_RELEASE_S = 2.0
+"""A car that holds the world this long (wall clock) is no longer waited for until its next Maestro bytes (a
+hung or stopped runtime must not stop the world; the launcher's answer timeout then judges it)."""
+LOCKSTEP_MAX_LEAD_S = 0.02
+"""Emulated time never runs ahead of real time; after a late wake-up it catches up at most this much."""
 
 
 @dataclass(frozen=True)
@@ -89,6 +99,11 @@ class FleetOptions:
     """Seed of the world (parameters, noise) and of the link-fault draws."""
     world_rate_hz: float = 200.0
     """Physics rate of the world."""
+    time_mode: str = "lockstep"
+    """lockstep: the world's emulated clock (`vehicle/simclock.py`) is the runtimes' clock, and the world waits
+    for a car that has not ticked: on a host too small for the fleet everything runs slower than real time and
+    nothing starves. real: the world keeps the host's real time and drops steps it cannot keep up with, the
+    runtimes keep their own clocks (the compute latency of the host then reaches the cars, as on a slow car)."""
     runtime_niceness: int = 0
     """The runtimes run this much nicer than the launcher. Above 0 the world (the physics and the devices, which
     on a real car never wait for the host) keeps time on a host too small for the fleet and the runtimes run
@@ -122,6 +137,8 @@ class FleetOptions:
         if self.controller not in car_config.CONTROLLERS:
             known = ", ".join(car_config.CONTROLLERS)
             raise ValueError(f"--controller must be one of {known}, got {self.controller!r}")
+        if self.time_mode not in TIME_MODES:
+            raise ValueError(f"--time must be one of {', '.join(TIME_MODES)}, got {self.time_mode!r}")
         if not 50.0 <= self.world_rate_hz <= 2000.0:
             raise ValueError(f"--world-rate must be in [50, 2000] Hz, got {self.world_rate_hz}")
         for fault in self.faults:
@@ -163,11 +180,18 @@ def car_config_dict(car: int, options: FleetOptions, start_s_m: float, ports: li
         "policy": {"controller": options.controller},
         "record": {"enabled": options.record, "directory": str((run_dir / "logs").resolve())},
     }
+    if options.time_mode == "lockstep":
+        data["loop"] = {"clock_file": str(clock_path(run_dir).resolve())}
     if options.controller == "policy":
         data["policy"]["path"] = str(Path(options.policy_path).resolve())
     if options.target_speed_mps is not None:
         data["car"]["target_speed_mps"] = float(options.target_speed_mps)
     return data
+
+
+def clock_path(run_dir: Path) -> Path:
+    """The emulated clock of a --time lockstep run."""
+    return run_dir / "clock"
 
 
 def motor_calibration(cfg: car_config.CarConfig) -> MotorCalibration:
@@ -272,10 +296,12 @@ class Monitor:
 
     def __init__(self, fleet_name: str, listen_port: int, car_ports: list[int], roster: Roster,
                  stale_after_s: float = car_config.PeersSection.stale_after_s,
-                 transport: TransportSecurity | None = None) -> None:
+                 transport: TransportSecurity | None = None, wall: Callable[[], float] = time.time) -> None:
         import zenoh  # the launcher's only Zenoh use; imported here so the world runs without it
 
         self.fleet = fleet_name
+        self.wall = wall
+        """The fleet's wall clock (the emulated one in a lockstep run): receive stamps."""
         self.table = PeerTable(fleet_name, None, None, stale_after_s, car_config.PeersSection.alive_after_s, roster)
         self.errors: ErrorLog = self.table.errors
         self.status: deque[tuple[float, str, bytes]] = deque(maxlen=4096)
@@ -294,7 +320,7 @@ class Monitor:
                 if len(sample.payload) > MAX_MESSAGE_BYTES:
                     self.table.drop("oversize")
                     return
-                buffer.append((time.time(), str(sample.key_expr), sample.payload.to_bytes()))
+                buffer.append((self.wall(), str(sample.key_expr), sample.payload.to_bytes()))
             except Exception as exc:  # never into Zenoh's thread
                 self.errors.record("monitor callback", exc)
         return callback
@@ -320,7 +346,7 @@ class CarRecord:
     """Latest status JSON the car published."""
     status_count: int = 0
     last_status_s: float | None = None
-    """Monotonic time of the latest status."""
+    """World time (emulated in a lockstep run) of the latest status."""
     last_status_wall_s: float = -math.inf
     """The car's own wall_s in its latest accepted status (a status must be later to be accepted)."""
     beliefs: list[tuple[float, float, np.ndarray, np.ndarray, int]] = field(default_factory=list)
@@ -348,17 +374,21 @@ class FleetResult:
     """CPU seconds of the launcher (world, emulators, monitor) while driving."""
     world_rss_peak_mb: float
     overrun_steps: int
-    """World steps dropped because the loop fell behind real time."""
+    """World steps dropped because the loop fell behind real time (--time real)."""
     late_ticks: int
     """Ticks that started more than one world period late."""
     device_stats: dict
     monitor: dict = field(default_factory=dict)
     """The monitor's own belief verification: accepted, drops by reason, receive-path errors by kind."""
+    driving_wall_s: float = 0.0
+    """Real seconds from every car up to the end (the emulated seconds over this is the real-time factor)."""
+    lockstep: dict = field(default_factory=dict)
+    """--time lockstep: seconds the world waited for cars, cars released, waits per car."""
 
 
 @dataclass
 class _RunClock:
-    """Book-keeping of one run's real-time loop."""
+    """Book-keeping of one run's loop."""
 
     start_mono: float
     world_cpu_start: float
@@ -366,9 +396,21 @@ class _RunClock:
     overrun_steps: int = 0
     late_ticks: int = 0
     ready_mono: float | None = None
-    """Monotonic time when every car had published a status (driving starts)."""
+    """Monotonic (real) time when every car had published a status (driving starts)."""
+    ready_world_s: float = 0.0
+    """World time at that moment."""
     ready_wall: float | None = None
     ready_index: int = 0
+    pace_origin: float = 0.0
+    """--time lockstep: real time of emulated time 0 (moves on whenever the world waited)."""
+    blocked_since: float | None = None
+    """--time lockstep: real time since when the world has been waiting for a car, None while it steps."""
+    gate_wait_s: float = 0.0
+    gate_waits: dict[int, int] = field(default_factory=dict)
+    """Car -> loop turns the world waited for it."""
+    released: dict[int, float] = field(default_factory=dict)
+    """Car -> its Maestro bytes' world time when the world stopped waiting for it (until it writes again)."""
+    releases: int = 0
 
 
 class Fleet:
@@ -392,6 +434,12 @@ class Fleet:
         self.motors: list[MotorEmulator] = []
         self._log_files: list[Any] = []
         self._stop_signal: int | None = None
+        self.clock: ClockWriter | None = None
+        """--time lockstep: the emulated clock the world writes and the runtimes read; None in real time."""
+
+    def wall(self) -> float:
+        """The fleet's wall clock: emulated in a lockstep run (what the cars stamp with), the host's otherwise."""
+        return self.clock.wall() if self.clock is not None else time.time()
 
     # ------------------------------------------------------------------------------------------ set-up
 
@@ -426,6 +474,8 @@ class Fleet:
             raise FileNotFoundError(f"--controller policy: model {opts.policy_path} not found "
                                     "(train and export one, or use --controller cacc)")
         self.run_dir.mkdir(parents=True, exist_ok=True)
+        if opts.time_mode == "lockstep":
+            self.clock = ClockWriter(clock_path(self.run_dir))
         ports = free_ports(opts.cars + 1)
         key_files, roster_file = provision_fleet(self.run_dir / "keys", self.fleet_name, list(range(opts.cars)))
         certs: dict[str, tuple[Path, Path]] = {}
@@ -461,7 +511,8 @@ class Fleet:
             self.procs.append(proc)
             self.proc_stats.append(ProcStats(proc.pid))
         self.monitor = Monitor(self.fleet_name, ports[opts.cars], ports[: opts.cars],
-                               Roster.load(roster_file, self.fleet_name), transport=self._monitor_transport(certs))
+                               Roster.load(roster_file, self.fleet_name), transport=self._monitor_transport(certs),
+                               wall=self.wall)
 
     def _monitor_transport(self, certs: dict[str, tuple[Path, Path]]) -> TransportSecurity | None:
         if not self.options.tls:
@@ -475,12 +526,12 @@ class Fleet:
     def _handle_signal(self, signum: int, _frame: Any) -> None:
         self._stop_signal = signum
 
-    def _take_messages(self, now_mono: float) -> None:
+    def _take_messages(self, world_s: float) -> None:
         """Status and beliefs the monitor received since the last call; a bad one is counted, never raised."""
         assert self.monitor is not None
         for _, key, payload in self.monitor.drain(self.monitor.status):
             try:
-                self._take_status(key, payload, now_mono)
+                self._take_status(key, payload, world_s)
             except Exception as exc:
                 self.monitor.errors.record("monitor status", exc)
         table = self.monitor.table
@@ -494,7 +545,7 @@ class Fleet:
             else:
                 self.records[car].bad_messages += 1
 
-    def _take_status(self, key: str, payload: bytes, now_mono: float) -> None:
+    def _take_status(self, key: str, payload: bytes, world_s: float) -> None:
         """A car's status, used only if signed by that car's key, fresh (wall_s within STATUS_FRESH_S of the
         launcher's clock and later than the last one: a replayed status cannot keep a dead car "answering") and
         of the right shape."""
@@ -510,12 +561,12 @@ class Fleet:
             status = None
         wall = status.get("wall_s") if isinstance(status, dict) else None
         if (not isinstance(status, dict) or status_problem(status) is not None or status.get("car_id") != car
-                or not _number(wall) or wall <= rec.last_status_wall_s or abs(time.time() - wall) > STATUS_FRESH_S):
+                or not _number(wall) or wall <= rec.last_status_wall_s or abs(self.wall() - wall) > STATUS_FRESH_S):
             rec.bad_messages += 1
             return
         rec.status, rec.last_status_wall_s = status, wall
         rec.status_count += 1
-        rec.last_status_s = now_mono
+        rec.last_status_s = world_s
 
     def _check_processes(self) -> str | None:
         for car, proc in enumerate(self.procs):
@@ -526,29 +577,37 @@ class Fleet:
         return None
 
     def run(self) -> FleetResult:
-        """Play the world in real time until the duration has been driven, a car stops answering, or a signal."""
+        """Play the world until the duration has been driven, a car stops answering, or a signal: in real time
+        (--time real) or in lockstep with the runtimes on the emulated clock (--time lockstep)."""
         opts = self.options
         dt = 1.0 / opts.world_rate_hz
         previous = {s: signal.signal(s, self._handle_signal) for s in (signal.SIGTERM, signal.SIGINT)}
         clock = _RunClock(start_mono=time.monotonic(), world_cpu_start=_own_cpu_s())
+        clock.pace_origin = clock.start_mono
         next_check = clock.start_mono
         outcome: tuple[str, int] | None = None
+        world_s = 0.0
         try:
             while outcome is None:
                 now_mono = time.monotonic()
-                elapsed = now_mono - clock.start_mono
-                self._play_world(clock, elapsed, dt)
+                if self.clock is None:
+                    world_s = now_mono - clock.start_mono
+                    self._play_world(clock, world_s, dt)
+                else:
+                    self._play_lockstep(clock, now_mono, dt)
+                    world_s = clock.steps_done * dt
                 if self._stop_signal is not None:
                     outcome = f"signal {signal.Signals(self._stop_signal).name}", EXIT_INTERRUPTED
                 elif now_mono >= next_check:
                     next_check = now_mono + 0.5
-                    outcome = self._supervise(clock, now_mono, elapsed)
-                time.sleep(max(0.0, clock.start_mono + (clock.steps_done + 1) * dt - time.monotonic()))
+                    outcome = self._supervise(clock, now_mono, world_s)
+                time.sleep(max(0.0, self._next_wake(clock, dt) - time.monotonic()))
         finally:
             for s, handler in previous.items():
                 signal.signal(s, handler)
         end_reason, exit_code = outcome
-        self._take_messages(time.monotonic())
+        end_mono = time.monotonic()
+        self._take_messages(world_s)
         for st in self.proc_stats:
             st.sample()
         if exit_code == EXIT_OK and self.world.collisions:
@@ -560,6 +619,10 @@ class Fleet:
             exit_code=exit_code, world_cpu_s=_own_cpu_s() - clock.world_cpu_start,
             world_rss_peak_mb=usage.ru_maxrss / 1024.0, overrun_steps=clock.overrun_steps,
             late_ticks=clock.late_ticks, device_stats=self.device_stats(), monitor=self.monitor_counts(),
+            driving_wall_s=end_mono - clock.ready_mono if clock.ready_mono is not None else 0.0,
+            lockstep={} if self.clock is None else {
+                "wait_s": round(clock.gate_wait_s, 3), "releases": clock.releases,
+                "waits_per_car": {str(c): n for c, n in sorted(clock.gate_waits.items())}},
         )
 
     def monitor_counts(self) -> dict:
@@ -591,10 +654,71 @@ class Fleet:
             for dev in (*self.imu, *self.ultrasonic):
                 dev.poll(t)
 
-    def _supervise(self, clock: _RunClock, now_mono: float, elapsed: float) -> tuple[str, int] | None:
+    def _play_lockstep(self, clock: _RunClock, now_mono: float, dt: float) -> None:
+        """The steps due in real time, each only once every driving car has ticked recently enough in emulated
+        time (`_lockstep_blockers`); a step then writes the emulated clock and plays the devices at its time.
+        While the world waits, emulated time stands still for everyone: the cars' devices send nothing new and
+        their loops sleep on."""
+        assert self.clock is not None
+        while True:
+            t = (clock.steps_done + 1) * dt
+            late = now_mono - (clock.pace_origin + t)
+            if late < 0.0:
+                return
+            if late > LOCKSTEP_MAX_LEAD_S:  # emulated time fell behind real time: it does not race to catch up
+                clock.pace_origin += late - LOCKSTEP_MAX_LEAD_S
+            for motor in self.motors:
+                motor.poll(t)
+            blockers = self._lockstep_blockers(clock, t)
+            if blockers:
+                if clock.blocked_since is None:
+                    clock.blocked_since = now_mono
+                for car in blockers:
+                    clock.gate_waits[car] = clock.gate_waits.get(car, 0) + 1
+                if now_mono - clock.blocked_since > LOCKSTEP_RELEASE_S:
+                    for car in blockers:
+                        clock.released[car] = self.motors[car].last_bytes_s
+                        clock.releases += 1
+                return
+            if clock.blocked_since is not None:
+                clock.gate_wait_s += now_mono - clock.blocked_since
+                clock.blocked_since = None
+            self.world.step(dt, self.clock.epoch_wall_s + t)
+            clock.steps_done += 1
+            self.clock.set(t)
+            for dev in (*self.imu, *self.ultrasonic):
+                dev.poll(t)
+
+    def _lockstep_blockers(self, clock: _RunClock, t: float) -> list[int]:
+        """Cars the world must wait for before it steps to `t`: driving (their Maestro has had bytes; their
+        process runs) and with their latest bytes more than the gate older than `t`."""
+        gate = LOCKSTEP_GATE_PERIODS / car_config.LoopSection.rate_hz
+        out = []
+        for car, motor in enumerate(self.motors):
+            last = motor.last_bytes_s
+            if last is None or t - last <= gate:
+                continue
+            if car in clock.released:
+                if last == clock.released[car]:
+                    continue
+                del clock.released[car]  # it wrote again: waited for again
+            if car < len(self.procs) and self.procs[car].poll() is not None:
+                continue
+            out.append(car)
+        return out
+
+    def _next_wake(self, clock: _RunClock, dt: float) -> float:
+        """Monotonic time of the loop's next turn: the next step's time, or soon while waiting for a car."""
+        if self.clock is None:
+            return clock.start_mono + (clock.steps_done + 1) * dt
+        if clock.blocked_since is not None:
+            return time.monotonic() + 0.001
+        return clock.pace_origin + (clock.steps_done + 1) * dt
+
+    def _supervise(self, clock: _RunClock, now_mono: float, world_s: float) -> tuple[str, int] | None:
         """Twice a second: messages, process health, readiness, timeouts, the live view; an outcome ends the run."""
         opts = self.options
-        self._take_messages(now_mono)
+        self._take_messages(world_s)
         for st in self.proc_stats:
             st.sample()
         dead = self._check_processes()
@@ -602,25 +726,26 @@ class Fleet:
             return dead, EXIT_NOT_ANSWERING
         if clock.ready_mono is None:
             if all(r.status_count for r in self.records):
-                clock.ready_mono, clock.ready_wall, clock.ready_index = now_mono, time.time(), self.world.truth.size
+                clock.ready_mono, clock.ready_wall, clock.ready_index = now_mono, self.wall(), self.world.truth.size
+                clock.ready_world_s = world_s
                 clock.world_cpu_start = _own_cpu_s()
                 for inj in self.injectors:
-                    inj.origin_s = elapsed
+                    inj.origin_s = world_s
                 for st in self.proc_stats:
                     st.cpu_s_start = st.cpu_s_end
-            elif elapsed > opts.startup_timeout_s:
+            elif now_mono - clock.start_mono > opts.startup_timeout_s:
                 silent = [r.car for r in self.records if not r.status_count]
                 return f"cars {silent} published no status within {opts.startup_timeout_s:.0f} s", EXIT_STARTUP
         else:
             silent = [r.car for r in self.records
-                      if r.last_status_s is not None and now_mono - r.last_status_s > opts.answer_timeout_s]
+                      if r.last_status_s is not None and world_s - r.last_status_s > opts.answer_timeout_s]
             if silent:
                 return f"cars {silent} stopped answering (no status for {opts.answer_timeout_s} s)", EXIT_NOT_ANSWERING
-            if now_mono - clock.ready_mono >= opts.duration_s:
+            if world_s - clock.ready_world_s >= opts.duration_s:
                 return "duration", EXIT_OK
         if self.on_view is not None:
             try:  # the view shows what peers sent: it must not end the run
-                self.on_view(self, -1.0 if clock.ready_mono is None else now_mono - clock.ready_mono)
+                self.on_view(self, -1.0 if clock.ready_mono is None else world_s - clock.ready_world_s)
             except Exception as exc:
                 self.monitor.errors.record("live view", exc)
         return None
@@ -672,6 +797,9 @@ class Fleet:
                 port.close()
         for log in self._log_files:
             log.close()
+        if self.clock is not None:
+            self.clock.close()
+            self.clock = None
 
     def __enter__(self) -> Fleet:
         return self

@@ -123,7 +123,9 @@ def build_report(result: FleetResult) -> dict[str, Any]:
         "cars": n, "controller": opts.controller,
         "policy": str(opts.policy_path) if opts.controller == "policy" else None,
         "duration_requested_s": opts.duration_s, "driven_s": _r(driven_s, 2),
-        "seed": opts.seed, "world_rate_hz": opts.world_rate_hz,
+        "seed": opts.seed, "world_rate_hz": opts.world_rate_hz, "time": opts.time_mode,
+        "driving_wall_s": _r(result.driving_wall_s, 2),
+        "real_time_factor": _r(driven_s / result.driving_wall_s, 3) if result.driving_wall_s > 0 else None,
         "world_steps_driven": int(t.size), "track": track.name, "lap_m": _r(lap, 3),
         "end_reason": result.end_reason, "exit_code": result.exit_code,
         "faults": [f.describe() for f in opts.faults],
@@ -186,11 +188,12 @@ def build_report(result: FleetResult) -> dict[str, Any]:
                 "lane_deviation_mean_cm": _r(100 * m_dev, 2), "lane_deviation_max_cm": _r(100 * x_dev, 2),
             })
     beliefs = {}
+    wall_s = result.driving_wall_s or driven_s  # CPU shares are of real seconds (lockstep runs slower than real)
     for i, rec in enumerate(result.cars):
         beliefs[i] = belief_scores(rec, truth, i, lap)
         st = rec.status
         stats = result.proc_stats[i] if i < len(result.proc_stats) else None
-        cpu = (stats.cpu_s_end - stats.cpu_s_start) / driven_s if stats and driven_s > 0 else None
+        cpu = (stats.cpu_s_end - stats.cpu_s_start) / wall_s if stats and wall_s > 0 else None
         per_car[i].update({
             "messages": message_counts(rec),
             "missed_deadlines": status_value(st, "loop.missed_deadlines"),
@@ -217,13 +220,14 @@ def build_report(result: FleetResult) -> dict[str, Any]:
     totals = {k: sum((c["messages"][k] or 0) for c in per_car.values()) for k in ("sent", "received", "dropped")}
     report["messages"] = totals
     report["cars"] = per_car
-    world_cpu = result.world_cpu_s / max(driven_s, 1e-9) if driven_s > 0 else None
+    world_cpu = result.world_cpu_s / wall_s if wall_s > 0 else None
     report["resources"] = {
         "world_cpu_percent_of_run": _r(100.0 * world_cpu, 1) if world_cpu is not None else None,
         "world_rss_peak_mb": _r(result.world_rss_peak_mb, 1),
         "runtimes_cpu_percent_total": _r(sum(c["cpu_percent"] or 0.0 for c in per_car.values()), 1),
         "world_overrun_steps": result.overrun_steps,
         "world_late_ticks": result.late_ticks,
+        "lockstep": result.lockstep or None,
         "device_bytes_dropped_unread": sum(d.get("bytes_dropped_unread", 0) for d in result.device_stats.values()),
         "imu_rate_emulated_hz": _r(float(np.median([d["imu_packets"] / 3.0 for d in result.device_stats.values()]))
                                    / world.time_s, 1) if world.time_s > 0 and result.device_stats else None,
@@ -276,6 +280,8 @@ def summary_table(report: dict[str, Any]) -> str:
     rows = [
         ("controller", run["controller"]),
         ("driven", f"{run['driven_s']} s, {run['cars']} cars ({run['end_reason']})"),
+        ("time", f"{run.get('time')}, real-time factor {run.get('real_time_factor')} "
+                 f"(waited for cars {(res.get('lockstep') or {}).get('wait_s', '-')} s)"),
         ("faults", ", ".join(f"car {f['car']} {f['device']} {f['kind']}@{f['start_s']}" for f in run["faults"]) or "-"),
         ("collisions (wall / car)", f"{safety['collisions']} ({safety['wall_contacts']} / {safety['car_contacts']})"),
         ("min gap", f"{safety.get('min_gap_m')} m"),

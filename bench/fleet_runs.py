@@ -70,6 +70,7 @@ def run(run_dir: Path, controller: str = "policy", seed: int = 0, duration_s: fl
                          for c, v in r["cars"].items()},
         "missed_deadlines": [v["missed_deadlines"] for v in r["cars"].values()],
         "starved": r["resources"].get("starved"), "imu_rate_emulated_hz": r["resources"].get("imu_rate_emulated_hz"),
+        "time": r["run"].get("time"), "real_time_factor": r["run"].get("real_time_factor"),
     })
     if fault_car is not None:
         car = str(fault_car)

@@ -143,3 +143,23 @@ def test_the_world_waits_only_for_a_driving_car_that_has_not_ticked(tmp_path):
 def test_time_mode_is_checked():
     with pytest.raises(ValueError, match="--time"):
         FleetOptions(time_mode="fast")
+
+
+def test_a_runtime_refuses_a_missing_clock_and_stamps_its_log_with_the_worlds_time(tmp_path):
+    import logging
+    import threading
+
+    from marlcc.vehicle.config import ConfigError
+    from marlcc.vehicle.runtime import open_clock
+
+    with pytest.raises(ConfigError, match=r"\[loop\] clock_file.*HIL world running"):
+        open_clock(str(tmp_path / "none"), threading.Event())
+    w = ClockWriter(tmp_path / "clock", epoch_wall_s=1000.0)
+    w.set(5.5)
+    factory = logging.getLogRecordFactory()
+    try:
+        open_clock(str(tmp_path / "clock"), threading.Event())
+        record = logging.getLogger("marlcc.test").makeRecord("marlcc.test", logging.INFO, "f", 1, "m", (), None)
+        assert record.created == pytest.approx(1005.5) and record.msecs == pytest.approx(500.0)
+    finally:
+        logging.setLogRecordFactory(factory)

@@ -24,7 +24,7 @@ import numpy as np
 from marlcc.shared import belief as belief_codec
 from marlcc.shared import sensors
 from marlcc.vehicle.brain import CarBrain, Decision, Sample
-from marlcc.vehicle.config import CarConfig
+from marlcc.vehicle.config import CarConfig, ConfigError
 from marlcc.vehicle.drivers import imu, maestro, ultrasonic
 from marlcc.vehicle.health import DeviceRate, FrozenSignal, InputHealth
 from marlcc.vehicle.keys import load_security
@@ -184,8 +184,7 @@ class Runtime:
                        if cfg.policy.controller == "policy" else None)
         self.brain = CarBrain(cfg, self.policy)
         self.stop_event = threading.Event()
-        self.emulated_clock = (ClockReader(cfg.loop.clock_file, interrupt=self.stop_event.is_set)
-                               if cfg.loop.clock_file else None)
+        self.emulated_clock = open_clock(cfg.loop.clock_file, self.stop_event) if cfg.loop.clock_file else None
         """The HIL world's clock when the config names one (`vehicle/simclock.py`), else None (the host's)."""
         monotonic, self.wall, sleep = (
             (self.emulated_clock.monotonic, self.emulated_clock.wall, self.emulated_clock.sleep)
@@ -361,6 +360,25 @@ class Runtime:
         payload = dumps(self.status(t))
         signer = self.security.signer
         self.link.publish_status(signer.sign_status(payload) if signer else payload)
+
+
+def open_clock(path: str, stop: threading.Event) -> ClockReader:
+    """The HIL world's clock, its sleeps ended by `stop`; the process's log records are stamped with its wall
+    time from then on (so a runtime's log lines and the fleet's trace share one clock)."""
+    try:
+        clock = ClockReader(path, interrupt=stop.is_set)
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"[loop] clock_file: {exc}") from exc
+    factory = logging.getLogRecordFactory()
+
+    def record(*args: Any, **kwargs: Any) -> logging.LogRecord:
+        rec = factory(*args, **kwargs)
+        rec.created = clock.wall()
+        rec.msecs = (rec.created - int(rec.created)) * 1000.0
+        return rec
+
+    logging.setLogRecordFactory(record)
+    return clock
 
 
 def belief_to_dict(m: belief_codec.Belief) -> dict[str, Any]:

@@ -474,3 +474,32 @@ def test_the_stored_mask_is_the_mask_of_its_own_step_across_resets():
     human = rollout.state[..., :-1].reshape(*rollout.state.shape[:2], n, -1)[..., 7] > 0.5  # global_state layout
     assert torch.equal(rollout.mask, ~human)
     assert not all(torch.equal(rollout.mask[t], rollout.mask[0]) for t in range(45))  # the humans changed
+
+
+def test_a_policy_that_does_not_learn_the_lateral_channel_never_moves_it():
+    """--no-learn-lateral: the env gets 0 on the lateral channel (the assist keeps the lane), the learned channel
+    still trains, the log-probability ignores the lateral channel, and the checkpoint's actor does the same."""
+
+    class Recording(LinePlatoon):
+        lateral: list[torch.Tensor] = []
+
+        def step(self, actions):
+            self.lateral.append(actions[..., 1].clone())
+            return super().step(actions)
+
+    env = Recording(seed=5)
+    learner = ppo.Learner(small_args(learn_lateral=False, total_env_steps=16 * 40 * 2), env=env)
+    before = learner.agent.actor.net[-1].weight.detach().clone()
+    learner.iterate()
+    assert all(torch.equal(a, torch.zeros_like(a)) for a in env.lateral) and len(env.lateral) == 40
+    assert not torch.equal(before[0], learner.agent.actor.net[-1].weight[0])  # the longitudinal head learns
+    actor = ppo.actor_from_checkpoint(learner.state_dict())
+    obs = torch.randn(9, 6)
+    assert torch.equal(actor(obs)[..., 1], torch.zeros(9)) and torch.equal(actor(obs), learner.agent.actor(obs))
+    dist = actor.dist(obs)
+    a = dist.sample()
+    moved = a.clone()
+    moved[..., 1] += 3.0
+    assert torch.equal(actor.log_prob(dist, a), actor.log_prob(dist, moved))
+    full = ppo.Actor(6, 2)
+    assert full.learned.tolist() == [1.0, 1.0]

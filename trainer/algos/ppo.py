@@ -110,6 +110,12 @@ class Args:
     holds the lane, so lateral exploration mostly touches walls"""
     log_std_bounds: tuple[float, float] = (-5.0, 0.0)
     """the policy's log standard deviation is clamped to this range"""
+    learn_lateral: bool = True
+    """the policy learns the lateral channel (a residual on the lane-keeping assist); --no-learn-lateral fixes it
+    at 0 (mean, noise, log-probability and entropy), so the assist alone keeps the lane and the policy learns the
+    longitudinal control only. On the testbed the learned lateral residual bought nothing (seed-3 policy, seed
+    1000: return 187.0 learned, 187.3 with it zeroed; lane deviation 1.4 vs 0.2 cm) and did not transfer to the
+    emulated fleet (estimator inconsistencies, a wall contact)"""
     noise_hold_steps: int = 10
     """exploration noise held for this many steps (1: redrawn every step); the action is the actor's mean at each
     step plus a noise drawn every k steps (as gSDE's sample frequency), so the car's jerk pays for exploration
@@ -350,17 +356,31 @@ class Actor(nn.Module):
     followed by the fixed safety layer where there is one."""
 
     def __init__(self, obs_dim: int, action_dim: int, init_log_std: float = -2.3,
-                 log_std_bounds: tuple[float, float] = (-5.0, 0.0), safety: SafetyLayer | None = None) -> None:
+                 log_std_bounds: tuple[float, float] = (-5.0, 0.0), safety: SafetyLayer | None = None,
+                 learn_lateral: bool = True) -> None:
         super().__init__()
         self.obs_norm = RunningNorm(obs_dim)
         self.net = mlp(obs_dim, action_dim, out_std=0.01)
         self.log_std = nn.Parameter(torch.full((action_dim,), init_log_std))
         self.log_std_bounds = tuple(log_std_bounds)
         self.safety = safety
+        learned = torch.ones(action_dim)
+        if not learn_lateral and action_dim > 1:
+            learned[1] = 0.0
+        self.register_buffer("learned", learned, persistent=False)
+        """1 for each action channel the policy learns, 0 for one held at 0 (--no-learn-lateral)."""
 
     def mean(self, obs: torch.Tensor) -> torch.Tensor:
-        """The network's mean action (before the safety layer: what the Gaussian is centred on)."""
-        return torch.tanh(self.net(self.obs_norm(obs)))
+        """The network's mean action (before the safety layer: what the Gaussian is centred on); 0 on a channel
+        it does not learn."""
+        return torch.tanh(self.net(self.obs_norm(obs))) * self.learned
+
+    def log_prob(self, dist: torch.distributions.Normal, action: torch.Tensor) -> torch.Tensor:
+        """Log-probability of an action summed over the learned channels."""
+        return (dist.log_prob(action) * self.learned).sum(-1)
+
+    def entropy(self, dist: torch.distributions.Normal) -> torch.Tensor:
+        return (dist.entropy() * self.learned).sum(-1)
 
     def constrain(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """An action in [-1, 1] through the safety layer (unchanged without one)."""
@@ -444,9 +464,10 @@ class Agent(nn.Module):
 
     def __init__(self, obs_dim: int, state_dim: int, action_dim: int, init_log_std: float = -2.3,
                  heads: int = 1, log_std_bounds: tuple[float, float] = (-5.0, 0.0),
-                 action_critic: ActionCritic | None = None, safety: SafetyLayer | None = None) -> None:
+                 action_critic: ActionCritic | None = None, safety: SafetyLayer | None = None,
+                 learn_lateral: bool = True) -> None:
         super().__init__()
-        self.actor = Actor(obs_dim, action_dim, init_log_std, log_std_bounds, safety)
+        self.actor = Actor(obs_dim, action_dim, init_log_std, log_std_bounds, safety, learn_lateral)
         self.critic = Critic(state_dim, obs_dim, heads)
         self.value_norm = RunningNorm(heads, clip=math.inf)
         self.action_critic = action_critic
@@ -552,7 +573,8 @@ class Learner:
         action_critic = (ActionCritic(e.state_dim, e.num_agents, e.action_dim, args.q_hidden, args.q_form)
                          if self.uses_shapley else None)
         self.agent = Agent(e.obs_dim, e.state_dim, e.action_dim, args.init_log_std, self.num_heads,
-                           args.log_std_bounds, action_critic, make_safety_layer(args, e)).to(self.device)
+                           args.log_std_bounds, action_critic, make_safety_layer(args, e),
+                           args.learn_lateral).to(self.device)
         self._set_log_std()
         ppo_params = [p for n, p in self.agent.named_parameters() if not n.startswith("action_critic.")]
         self.optimizer = torch.optim.Adam(ppo_params, lr=args.learning_rate, eps=1e-5)
@@ -698,7 +720,7 @@ class Learner:
             if want_hoods:
                 hoods.append(e.neighbourhoods(a.shapley_neighbourhood))
             dist = self.agent.actor.dist(obs)
-            action = dist.mean + dist.stddev * self._exploration_noise()
+            action = dist.mean + dist.stddev * self._exploration_noise() * self.agent.actor.learned
             values = self.agent.value(state, obs)
             result = e.step(self.agent.actor.constrain(obs, action) * scale)
             done = result.done.bool()
@@ -711,7 +733,7 @@ class Learner:
                 bootstrap = torch.where(truncated.view(-1, 1, 1), final, bootstrap)
             rewards = self.reward_streams(result, mask).float()
             for k, v in (("obs", obs), ("state", state), ("actions", action), ("means", dist.mean),
-                         ("logprobs", dist.log_prob(action).sum(-1)), ("rewards", rewards),
+                         ("logprobs", self.agent.actor.log_prob(dist, action)), ("rewards", rewards),
                          ("dones", done.float()), ("bootstrap", bootstrap), ("values", values), ("mask", mask)):
                 buf[k].append(v)
             self._track_episodes(result)
@@ -768,7 +790,7 @@ class Learner:
             for start in range(0, B, mb):
                 idx = perm[start:start + mb]
                 dist = self.agent.actor.dist(b_obs[idx])
-                logp = dist.log_prob(b_act[idx]).sum(-1)
+                logp = self.agent.actor.log_prob(dist, b_act[idx])
                 log_ratio = logp - b_logp[idx]
                 ratio = log_ratio.exp()
                 adv = b_adv[idx]
@@ -784,7 +806,7 @@ class Learner:
                     stats["value_clipfrac"].append((clipped_loss > v_loss).float().mean().item())
                     v_loss = torch.max(v_loss, clipped_loss)
                 v_loss = 0.5 * v_loss.mean()
-                entropy = dist.entropy().sum(-1).mean()
+                entropy = self.agent.actor.entropy(dist).mean()
                 loss = pg_loss + a.vf_coef * v_loss - a.ent_coef * entropy
                 if b_label is not None:
                     bc_loss = ((self.agent.actor.mean(b_obs[idx]) - b_label[idx]) ** 2).sum(-1).mean()
@@ -982,6 +1004,6 @@ def actor_from_checkpoint(ckpt: dict[str, Any]) -> Actor:
     weights = {k[len(prefix):]: v for k, v in ckpt["agent"].items() if k.startswith(prefix)}
     safety = SafetyLayer(*weights["safety.params"].tolist()) if "safety.params" in weights else None
     actor = Actor(dims["obs"], dims["action"], log_std_bounds=tuple(args.get("log_std_bounds", (-5.0, 0.0))),
-                  safety=safety)
+                  safety=safety, learn_lateral=args.get("learn_lateral", True))
     actor.load_state_dict(weights)
     return actor.eval()

@@ -85,6 +85,12 @@ def barrier_accel_limit(gap_m: Any, closing_speed_mps: Any, speed_mps: Any, ahea
     return xp.where(ahead_present > 0.5, bound, 0.0 * bound + free_mps2)
 
 
+def speed_barrier_accel_limit(speed_mps: Any, max_speed_mps: float, rate_per_s: float) -> Any:
+    """The largest acceleration that keeps the speed barrier h = v_max - v >= 0 forward invariant
+    (dh/dt = -a >= -rate h): a <= rate (v_max - v). It brakes a car above v_max back to it."""
+    return rate_per_s * (max_speed_mps - speed_mps)
+
+
 def lateral_barrier_bounds(d: Any, d_dot: Any, d_max_m: float, headway_s: float, rate_per_s: float
                            ) -> tuple[Any, Any]:
     """(lowest, highest) lateral acceleration d'' that keeps both lane barriers h = d_max -+ d - T d' >= 0

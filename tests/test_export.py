@@ -190,3 +190,29 @@ def test_the_lateral_barrier_keeps_the_car_in_its_lane():
     assert total <= upper + 1e-5 and upper < 0.0  # a full push left ends as the barrier's push right
     assert -1.0 < out[1, 1] < 0.0  # a push back is allowed, short of overshooting into the other wall
     assert out[2, 1] == pytest.approx(0.3)
+
+
+def test_the_speed_cap_brakes_a_car_above_it_and_travels_in_the_model(trained_like_actor, tmp_path):
+    """With max_speed_mps the layer lets a car below the cap accelerate less the closer it is, brakes one above
+    it, on open road; onnxruntime equals torch. A layer saved before the cap (11 values) loads without one."""
+    from marlcc.shared import features
+    from marlcc.trainer.algos.ppo import SafetyLayer, actor_from_checkpoint
+
+    layer = SafetyLayer(0.15, 0.6, 2.0, 3.0, 0.5, 1.0, max_speed_mps=1.0)
+    slow, near, fast = (_observation(v, 0.0, 4.5, 0.0) for v in (0.5, 0.95, 1.2))
+    out = layer(torch.stack([slow, near, fast]), torch.ones(3, 2))[:, 0]
+    expected = [features.speed_barrier_accel_limit(v, 1.0, 2.0) / 3.0 for v in (0.5, 0.95, 1.2)]  # 3 m/s^2 scale
+    assert out.tolist() == pytest.approx(expected, abs=1e-3)  # 2 (1.0 - v): 1/3, 1/30, -2/15
+    assert out[0] > out[1] > 0.0 > out[2]
+    assert SafetyLayer(0.15, 0.6, 2.0, 3.0, 0.5, 1.0)(fast.unsqueeze(0), torch.ones(1, 2))[0, 0] == 1.0
+    actor = Actor(LAYOUT.size, 2, safety=layer)
+    actor.load_state_dict({**trained_like_actor.state_dict(), "safety.params": layer.params}, strict=True)
+    actor.eval()
+    obs = torch.stack([slow, near, fast])
+    path = export.export_actor(actor, tmp_path / "capped.onnx", "testbed", "marlcc", [3.0, 1.5], commit="abc")
+    session, _ = export.load_policy(path)
+    assert np.allclose(session.run(["action"], {"obs": obs.numpy()})[0], actor(obs).detach().numpy(), atol=1e-4)
+    old = {f"actor.{k}": v for k, v in actor.state_dict().items()}
+    old["actor.safety.params"] = layer.params[:11].clone()
+    loaded = actor_from_checkpoint({"dims": {"obs": LAYOUT.size, "action": 2}, "args": {}, "agent": old})
+    assert loaded.safety.values["max_speed_mps"] == SafetyLayer.NO_SPEED_CAP

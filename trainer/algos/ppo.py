@@ -141,6 +141,11 @@ class Args:
     reached 184 and 196 (CACC 167; README, issue 9)"""
     safety_rate_per_s: float = 2.0
     """how fast the barrier may be approached (its class-K gain, 1/s)"""
+    safety_max_speed_factor: float = 1.1
+    """the safety layer also caps the speed at this times the scenario's target speed (a barrier on v_max - v;
+    0: no cap). Without it the testbed learner reached 1.2-1.55 m/s on the straights (target 0.9; CACC never
+    exceeds it) and on the emulated fleet a car at 1.08 m/s left the lane into the wall after estimator
+    inconsistencies (README, issue 9)"""
     safety_lane_margin_m: float = 0.03
     """the lateral barrier keeps the car's side this far inside the wall"""
     action_smoothing: float = 0.8
@@ -226,9 +231,11 @@ def make_safety_layer(args: Args, env: VecEnv) -> SafetyLayer | None:
     ctrl, car = env.ctrl, scenario.vehicle
     lane_limit = min(r.lane_width_m for r in scenario.routes) / 2 - car.width_m / 2 - args.safety_lane_margin_m
     assist = 1.0 if getattr(getattr(env, "config", None), "lane_keeping_assist", True) else 0.0
+    cap = (args.safety_max_speed_factor * scenario.target_speed_mps if args.safety_max_speed_factor > 0
+           else SafetyLayer.NO_SPEED_CAP)
     return SafetyLayer(0.5 * scenario.standstill_m, args.safety_headway_s, args.safety_rate_per_s,
                        float(env.action_scale[0]), ctrl.stop_margin_m, ctrl.clearance_s, float(env.action_scale[1]),
-                       max(lane_limit, 0.0), car.ref_offset_m, assist, args.action_smoothing)
+                       max(lane_limit, 0.0), car.ref_offset_m, assist, args.action_smoothing, cap)
 
 
 def make_env(args: Args) -> VecEnv:
@@ -304,14 +311,17 @@ class SafetyLayer(nn.Module):
     car runs what was trained."""
 
     PARAMS = ("margin_m", "headway_s", "rate_per_s", "accel_scale_mps2", "stop_margin_m", "clearance_s",
-              "lateral_scale_mps2", "lane_limit_m", "ref_offset_m", "assist", "smoothing")
+              "lateral_scale_mps2", "lane_limit_m", "ref_offset_m", "assist", "smoothing", "max_speed_mps")
+    NO_SPEED_CAP = 1.0e3
+    """max_speed_mps of a layer without a speed cap (and of layers saved before it had one)."""
 
     def __init__(self, margin_m: float, headway_s: float, rate_per_s: float, accel_scale_mps2: float,
                  stop_margin_m: float, clearance_s: float, lateral_scale_mps2: float = 1.0, lane_limit_m: float = 0.0,
-                 ref_offset_m: float = 0.0, assist: float = 1.0, smoothing: float = 0.0) -> None:
+                 ref_offset_m: float = 0.0, assist: float = 1.0, smoothing: float = 0.0,
+                 max_speed_mps: float = NO_SPEED_CAP) -> None:
         super().__init__()
         values = (margin_m, headway_s, rate_per_s, accel_scale_mps2, stop_margin_m, clearance_s, lateral_scale_mps2,
-                  lane_limit_m, ref_offset_m, assist, smoothing)
+                  lane_limit_m, ref_offset_m, assist, smoothing, max_speed_mps)
         self.values = dict(zip(self.PARAMS, (float(x) for x in values), strict=True))
         self.register_buffer("params", torch.tensor([self.values[k] for k in self.PARAMS]))
         self.crossing = ControllerConfig(standstill_m=margin_m, stop_margin_m=stop_margin_m, clearance_s=clearance_s)
@@ -325,6 +335,9 @@ class SafetyLayer(nn.Module):
         speed, gap, closing, present = controllers.leader_terms(obs, self.crossing)
         bound = features.barrier_accel_limit(gap, closing, speed, present.float(), v["margin_m"], v["headway_s"],
                                              v["rate_per_s"])
+        if v["max_speed_mps"] < self.NO_SPEED_CAP:
+            bound = torch.minimum(bound, features.speed_barrier_accel_limit(speed, v["max_speed_mps"],
+                                                                            v["rate_per_s"]))
         return bound / v["accel_scale_mps2"]
 
     def lateral_limits(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -1003,6 +1016,8 @@ def actor_from_checkpoint(ckpt: dict[str, Any]) -> Actor:
     prefix = "actor."
     weights = {k[len(prefix):]: v for k, v in ckpt["agent"].items() if k.startswith(prefix)}
     safety = SafetyLayer(*weights["safety.params"].tolist()) if "safety.params" in weights else None
+    if safety is not None:
+        weights["safety.params"] = safety.params  # a layer saved before the speed cap: its default (none) added
     actor = Actor(dims["obs"], dims["action"], log_std_bounds=tuple(args.get("log_std_bounds", (-5.0, 0.0))),
                   safety=safety, learn_lateral=args.get("learn_lateral", True))
     actor.load_state_dict(weights)

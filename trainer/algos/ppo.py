@@ -141,6 +141,10 @@ class Args:
     reached 184 and 196 (CACC 167; README, issue 9)"""
     safety_rate_per_s: float = 2.0
     """how fast the barrier may be approached (its class-K gain, 1/s)"""
+    safety_margin_factor: float = 1.0
+    """the headway barrier's standstill margin, times the scenario's standstill gap (1.0: CACC's, 0.3 m on the
+    testbed). At 0.5 the testbed learner queued 0.15 m behind the car ahead, 3 cm above the car's own range brake
+    (`safety.min_gap_m` 0.12 on a noisy beam), which then braked the emulated fleet to a crawl"""
     safety_max_speed_factor: float = 1.1
     """the safety layer also caps the speed at this times the scenario's target speed (a barrier on v_max - v;
     0: no cap). Without it the testbed learner reached 1.2-1.55 m/s on the straights (target 0.9; CACC never
@@ -223,8 +227,8 @@ class Args:
 
 
 def make_safety_layer(args: Args, env: VecEnv) -> SafetyLayer | None:
-    """The safety layer for `env` (margin: half the scenario's standstill gap), None when off or when the env's
-    observations are not the shared layout's."""
+    """The safety layer for `env` (margin: safety_margin_factor x the scenario's standstill gap), None when off or
+    when the env's observations are not the shared layout's."""
     scenario = getattr(env, "scenario", None)
     if not args.safety_layer or scenario is None or env.obs_dim != LAYOUT.size or args.no_dgc:
         return None
@@ -233,7 +237,7 @@ def make_safety_layer(args: Args, env: VecEnv) -> SafetyLayer | None:
     assist = 1.0 if getattr(getattr(env, "config", None), "lane_keeping_assist", True) else 0.0
     cap = (args.safety_max_speed_factor * scenario.target_speed_mps if args.safety_max_speed_factor > 0
            else SafetyLayer.NO_SPEED_CAP)
-    return SafetyLayer(0.5 * scenario.standstill_m, args.safety_headway_s, args.safety_rate_per_s,
+    return SafetyLayer(args.safety_margin_factor * scenario.standstill_m, args.safety_headway_s, args.safety_rate_per_s,
                        float(env.action_scale[0]), ctrl.stop_margin_m, ctrl.clearance_s, float(env.action_scale[1]),
                        max(lane_limit, 0.0), car.ref_offset_m, assist, args.action_smoothing, cap)
 

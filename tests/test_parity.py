@@ -7,6 +7,7 @@ recorded before the observation builder and the controllers moved into `shared/`
 """
 
 import dataclasses
+import json
 import logging
 from pathlib import Path
 
@@ -206,5 +207,7 @@ def test_a_model_without_the_key_is_accepted_with_a_warning(tmp_path, caplog):
 
 def test_the_shipped_model_loads_on_the_car_with_the_default_config():
     model = Path(__file__).resolve().parents[1] / "models" / "testbed.onnx"
-    policy = OnnxPolicy(model, control=CarConfig().cacc)
-    assert params.CONTROL_PARAMS_KEY not in policy.metadata  # exported before the key: accepted with a warning
+    policy = OnnxPolicy(model, control=CarConfig().cacc)  # refused if its control parameters were not the car's
+    assert params.CONTROL_PARAMS_KEY in policy.metadata
+    training = json.loads(policy.metadata[policy_meta.TRAINING])
+    assert training["pretraining"] == "none" and training["init_from"] == "none"  # learned from scratch

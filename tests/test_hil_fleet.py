@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import time
+import tomllib
 
 import numpy as np
 import pytest
@@ -133,14 +134,20 @@ def test_fleet_front_beam_off_and_motor_off_end_in_controlled_stops_without_cont
     assert all(report["cars"][c]["guard_counts"]["estimator_inconsistent"] == 0 for c in ("0", "1", "3"))
 
 
-def test_fleet_imu_garbage_brings_a_controlled_stop(tmp_path):
-    """Garbage on the IMU line: the runtime sees only bad checksums, its guard stops the car, then it drives on."""
+@pytest.mark.parametrize("time_mode", ["lockstep", "real"])
+def test_fleet_imu_garbage_brings_a_controlled_stop(tmp_path, time_mode):
+    """Garbage on the IMU line: the runtime sees only bad checksums, its guard stops the car, then it drives on;
+    on the world's emulated clock (lockstep) and on the host's (real)."""
     run_dir = tmp_path / "run"
     cmd = [str(HIL), "fleet", "--cars", "1", "--duration", "12", "--no-live", "--no-record", "--controller", "cacc",
-           "--fault", "0.imu=garbage@4-8", "--run-dir", str(run_dir), "--report", str(tmp_path / "r.json")]
+           "--fault", "0.imu=garbage@4-8", "--run-dir", str(run_dir), "--report", str(tmp_path / "r.json"),
+           "--time", time_mode]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     report = json.loads((tmp_path / "r.json").read_text())
+    assert report["run"]["time"] == time_mode and report["run"]["driven_s"] >= 12 - 1
+    clock_file = tomllib.loads((run_dir / "car0.toml").read_text())["loop"]["clock_file"]
+    assert clock_file == (str((run_dir / "clock").resolve()) if time_mode == "lockstep" else "")
     assert report["devices"]["0"]["faults_applied"]["imu"]["garbage"] > 300
     assert report["cars"]["0"]["guard_counts"]["imu_stale"] > 0
     trace = np.load(run_dir / "trace.npz")

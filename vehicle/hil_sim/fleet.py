@@ -649,10 +649,17 @@ class Fleet:
             t = min(elapsed, (clock.steps_done + 1) * dt)
             for motor in self.motors:
                 motor.poll(t)
-            self.world.step(dt, wall)
-            clock.steps_done += 1
-            for dev in (*self.imu, *self.ultrasonic):
-                dev.poll(t)
+            self._step(clock, t, dt, wall)
+
+    def _step(self, clock: _RunClock, t: float, dt: float, wall: float) -> None:
+        """One world step to time `t` (its truth stamped `wall`), the emulated clock (lockstep) moved to it, then
+        the sensors' output at `t` (the motors were polled before it: their commands act during the step)."""
+        self.world.step(dt, wall)
+        clock.steps_done += 1
+        if self.clock is not None:
+            self.clock.set(t)
+        for dev in (*self.imu, *self.ultrasonic):
+            dev.poll(t)
 
     def _play_lockstep(self, clock: _RunClock, now_mono: float, dt: float) -> None:
         """The steps due in real time, each only once every driving car has ticked recently enough in emulated
@@ -683,11 +690,7 @@ class Fleet:
             if clock.blocked_since is not None:
                 clock.gate_wait_s += now_mono - clock.blocked_since
                 clock.blocked_since = None
-            self.world.step(dt, self.clock.epoch_wall_s + t)
-            clock.steps_done += 1
-            self.clock.set(t)
-            for dev in (*self.imu, *self.ultrasonic):
-                dev.poll(t)
+            self._step(clock, t, dt, self.clock.epoch_wall_s + t)
 
     def _lockstep_blockers(self, clock: _RunClock, t: float) -> list[int]:
         """Cars the world must wait for before it steps to `t`: driving (their Maestro has had bytes; their

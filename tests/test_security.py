@@ -13,7 +13,7 @@ import zenoh
 from test_vehicle_runtime import wait_for
 
 from marlcc.shared import belief, topics
-from marlcc.vehicle import keys
+from marlcc.vehicle import keys, safety
 from marlcc.vehicle.config import ConfigError, from_dict
 from marlcc.vehicle.peers import (
     MAX_PER_KEY,
@@ -313,13 +313,17 @@ def test_a_hostile_peer_cannot_steer_a_car_and_the_check_would_catch_one_that_co
         tap = attacker.declare_subscriber(key(2), lambda sample: captured.append(sample.payload.to_bytes()))
         assert wait_for(lambda: captured, 5.0)
         stolen = keys.Signer(2, FLEET, keys.read_private_key(world.security(FLEET, 2)["key_file"]))
-        # The attacker must be connected to both cars before the counted flood: probe, on every key the flood
-        # uses that no car publishes on, until both cars count a bad key for each probe round.
+        # The attacker must reach both cars on every key the flood uses before the counted flood: probe each key
+        # that no car publishes on alone, until both cars count a bad key for it; then wait until the counts stand
+        # still, so no probe in flight lands in the flood's count.
         odd_keys = [f"marlcc/{FLEET}/car/{c}/belief" for c in ("x", "²", "٢")]
-        probes = [dict(rt.table.drops) for rt in runtimes]
-        assert wait_for(lambda: ([attacker.put(k, b"") for k in odd_keys], all(
-            rt.table.drops["bad_key"] >= probes[i]["bad_key"] + len(odd_keys) for i, rt in enumerate(runtimes)))[1],
-            5.0)
+        for odd in odd_keys:
+            base = [rt.table.drops["bad_key"] for rt in runtimes]
+            assert wait_for(lambda: (attacker.put(odd, b""), all(
+                rt.table.drops["bad_key"] > base[i] for i, rt in enumerate(runtimes)))[1], 5.0), odd
+        settled = []
+        assert wait_for(lambda: (settled.append([rt.table.drops["bad_key"] for rt in runtimes]),
+                                 len(settled) > 10 and settled[-1] == settled[-11])[1], 5.0)
 
         def phantom(seq: int, signer_id: int = 2) -> belief.Belief:
             own = first.brain.estimator.mean
@@ -337,8 +341,8 @@ def test_a_hostile_peer_cannot_steer_a_car_and_the_check_would_catch_one_that_co
                 (f"marlcc/{FLEET}/car/٢/belief", captured[-1]),
                 (key(2), b""),
                 (key(2), b"\xff" * 60_000),  # big: malformed
-                (key(2), b"\xff" * 1_000_000),  # huge: dropped in the callback without a copy
-            ]
+            ] + [(key(2), b"\xff" * 1_000_000)] * (i % 10 == 0)  # huge: dropped in the callback without a copy
+            # (four of them: forty were 40 MB a car in 2 s, and a slow host's link lost messages under them)
 
         before = [dict(rt.table.drops) for rt in runtimes]
         accepted_before = first.table.peers[2].accepted
@@ -350,7 +354,7 @@ def test_a_hostile_peer_cannot_steer_a_car_and_the_check_would_catch_one_that_co
             states.append(first.last_command.state)
             time.sleep(0.05)
         expected = {"unsigned": 40, "unknown_key": 40, "wrong_key": 40, "bad_key": 80, "malformed": 80,
-                    "oversize": 40}
+                    "oversize": 4}
 
         def dropped(reason: str) -> int:
             return first.table.drops[reason] - before[0][reason]
@@ -358,16 +362,23 @@ def test_a_hostile_peer_cannot_steer_a_car_and_the_check_would_catch_one_that_co
         # Car 2 ignores everything on its own key, and counts what came on the others. The 40 wrongly signed
         # ones are refused by their signature, or unchecked once a tick's budget of checks is spent (a tick that
         # came late on a slow host holds several rounds): bad_signature or flood, never accepted.
-        assert wait_for(lambda: all(dropped(r) >= n for r, n in expected.items())
-                        and dropped("bad_signature") > 0 and dropped("bad_signature") + dropped("flood") >= 40
-                        and second.table.drops["bad_key"] - before[1]["bad_key"] >= 80, 5.0), \
-            ({r: dropped(r) for r in (*expected, "bad_signature", "flood", "burst")},
-             second.table.drops["bad_key"] - before[1]["bad_key"])
+        # Zenoh is not lossless on a host starved of CPU (on 2 cores under 3 busy loops a car missed 1 of the 80
+        # bad keys and counted 8 malformed twice: the links' failover): each reason must hold 90 % of its sends.
+        def most(n: int) -> int:
+            return n - n // 10
+
+        assert wait_for(lambda: all(dropped(r) >= most(n) for r, n in expected.items())
+                        and dropped("bad_signature") > 0 and dropped("bad_signature") + dropped("flood") >= most(40)
+                        and second.table.drops["bad_key"] - before[1]["bad_key"] >= most(80), 5.0), \
+            str(({r: dropped(r) for r in (*expected, "bad_signature", "flood", "burst", "overflow")},
+                 second.table.drops["bad_key"] - before[1]["bad_key"]))
         assert first.table.drops["replayed"] > before[0]["replayed"]
         assert first.table.drops["error"] == 0 and not first.table.errors.counts
         assert first.table.peers[2].latest.seq < 10**6 and first.table.peers[2].accepted > accepted_before + 20
         # The real gap is about 1.4 m (CACC wants 0.3 m + 0.6 s x speed); the phantom's would be about 0.05 m.
-        assert min(gaps) > 0.6 and set(states) == {"ok"}, (min(gaps), set(states))
+        # A phantom this close would brake it (min_gap, ttc_brake). A host starved of CPU may stop it for its own
+        # late motor writes or IMU samples: not the attack's doing, and a stop, never a drive into anything.
+        assert min(gaps) > 0.6 and not set(states) & set(safety.BRAKES), (min(gaps), set(states))
         print(f"gap under attack: min {min(gaps):.2f} m, max {max(gaps):.2f} m; drops {first.table.drops}")
         assert all(t.is_alive() for t in threads)
 

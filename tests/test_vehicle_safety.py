@@ -444,3 +444,24 @@ def test_a_side_or_angled_beam_that_repeats_itself_while_moving_is_stuck_and_not
         standing.estimate(0.05, Sample(ranges_new={"left": 0.2}, ranges_fresh={"left": 0.2}, imu_age_s=0.01,
                                        ranges_age_s=0.05, device_health=dict(ALL_OK)))
     assert not standing.stuck("left")
+
+
+def test_a_stuck_beam_is_dropped_early_where_the_map_says_its_range_should_have_moved():
+    """A stuck front_right beam (fault matrix ultrasonic.front_right:stuck) dragged the belief 0.3 m back along the
+    track in the 2 s the 20-repeat check needed, and car 2 left the lane. Where the wall range the map predicts
+    for a beam moves by beam_stuck_change_m while the beam repeats itself beam_stuck_fast_samples times, the beam
+    is stuck at once; a repeated range where the prediction holds still (a wall alongside) waits for the 20."""
+    b = brain()
+    b.estimator.reset(np.array([8.5, 0.0, 0.0, 0.5, 0.0]), np.diag([1e-4, 1e-4, 1e-4, 1e-4, 1e-4]))
+    flagged = {}
+    for k in range(LIM.front_stuck_samples - 2):
+        ranges = {"front_left": 0.412, "right": 0.2}  # front_left frozen; right repeats beside a wall
+        b.applied = np.array([0.5, 0.0])
+        b.estimate(0.05, Sample(ranges_new=ranges, ranges_fresh=ranges, imu_age_s=0.01, ranges_age_s=0.05,
+                                device_health=dict(ALL_OK)))
+        for m in ranges:
+            if b.stuck(m):
+                flagged.setdefault(m, k)
+    _, _, first, now = b.monitor.repeats["right"]
+    assert abs(now - first) < LIM.beam_stuck_change_m  # the prediction for the right beam barely moved
+    assert flagged == {"front_left": LIM.beam_stuck_fast_samples}, flagged

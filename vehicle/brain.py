@@ -10,7 +10,9 @@ What the brain adds for safety (`SafetyMonitor`), from the car's own sensors and
   obstacle; farther than the farthest one, most of the time, is a beam that sees through walls (implausible);
 - front-beam health over time (device health from the runtime, stuck or implausible readings); every other
   beam that repeats its reading safety.front_stuck_samples times in a row while the car is told to move is
-  stuck too (the runtime checks the front one): the estimator stops taking it and it keeps no lane;
+  stuck too (the runtime checks the front one), and so is one that repeats it beam_stuck_fast_samples times
+  while the wall range the map predicts for it moved by beam_stuck_change_m: the estimator stops taking it
+  and it keeps no lane;
 - estimator consistency: IMU updates rejected tick after tick (a stuck or wrong IMU, or a car that does not
   move as commanded: a dead motor) -> `estimator_inconsistent`, held for `inconsistent_hold_s`;
 - actuator faults: while motor writes fail the prediction stops trusting the command (the Maestro holds
@@ -233,17 +235,29 @@ class CarBrain:
 
     def _observe_repeats(self, sample: Sample) -> None:
         """Count each beam's bit-identical readings in a row while the car is told to move (the front beam's
-        stuck check is the runtime's; a beam at its maximum repeats whenever nothing is in range)."""
+        stuck check is the runtime's; a beam at its maximum repeats whenever nothing is in range), with the range
+        the map predicts at the belief for the first of them and for the latest."""
         moving = self.applied[0] > 0.0
-        for m, r in sample.ranges_new.items():
-            last, n = self.monitor.repeats.get(m, (None, 0))
-            if r >= sensors.ULTRASONIC_MAX_M:
-                continue
-            self.monitor.repeats[m] = (r, n + 1 if r == last and moving else 0 if r != last else n)
+        names = [m for m, r in sample.ranges_new.items() if m != "front" and r < sensors.ULTRASONIC_MAX_M]
+        expected = dict(zip(names, self.estimator.ranges_along(np.zeros(1), names)[0], strict=True)) if names else {}
+        for m in names:
+            r, now = sample.ranges_new[m], float(expected[m])
+            last, n, first, _ = self.monitor.repeats.get(m, (None, 0, now, now))
+            if r != last:
+                self.monitor.repeats[m] = (r, 0, now, now)
+            elif moving:
+                self.monitor.repeats[m] = (r, n + 1, first, now)
 
     def stuck(self, mount: str) -> bool:
-        """A beam other than the front one repeated itself front_stuck_samples times while the car moved."""
-        return mount != "front" and self.monitor.repeats.get(mount, (None, 0))[1] >= self.cfg.safety.front_stuck_samples
+        """A beam other than the front one repeated itself while the car moved: front_stuck_samples times, or
+        beam_stuck_fast_samples times while the range the map predicts for it changed by beam_stuck_change_m
+        (a live beam would have followed; a stuck one drags the belief to its frozen value meanwhile)."""
+        if mount == "front" or mount not in self.monitor.repeats:
+            return False
+        _, n, first, now = self.monitor.repeats[mount]
+        lim = self.cfg.safety
+        return n >= lim.front_stuck_samples or (n >= lim.beam_stuck_fast_samples
+                                                and abs(now - first) >= lim.beam_stuck_change_m)
 
     def _log_odometer(self, s_before: float) -> None:
         mon, est = self.monitor, self.estimator

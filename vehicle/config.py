@@ -209,6 +209,12 @@ class SafetySection:
     front_stuck_samples: int = 20
     """This many identical ranges of one beam in a row (below the sensor's maximum) while moving: the beam is stuck
     (the front one: the runtime's device health; the others: the brain stops taking them)."""
+    beam_stuck_fast_samples: int = 5
+    """A side or angled beam that repeats its range this many times in a row while moving, and while the wall range
+    the map predicts for it changed by beam_stuck_change_m, is stuck (a live beam has 1 cm of noise: five equal
+    millimetre readings in a row are rare, and equal ones where the wall moved do not happen)."""
+    beam_stuck_change_m: float = 0.05
+    """See beam_stuck_fast_samples."""
     front_degraded_speed_mps: float = 0.2
     """Front beam unhealthy: crawl at most this fast for front_degraded_s, then stop under control."""
     front_degraded_s: float = 2.0

@@ -20,8 +20,9 @@ def straight() -> Track:
 
 
 def test_ukf_matches_linear_kalman_filter_on_the_longitudinal_channel(rng):
-    # Straight road, no steering, lateral states pinned: s' = v, v' = (v_cmd - v)/tau is linear and so are
-    # the IMU's a_x = (v_cmd - v)/tau and the gap to a car ahead; the UT is then exact and equals the KF.
+    # Straight road, no steering, lateral states pinned: s' = v, v' = (v_cmd - v)/tau is linear and so is
+    # the IMU's a_x = (v_cmd - v)/tau; the UT is then exact and equals the KF. A front range on the car ahead
+    # is no measurement of the own pose (it is left out: the belief of that car never moves this one).
     track = straight()
     noise = estimation.NoiseModel(process_std=(0.02, 1e-7, 1e-7, 0.3, 1e-7))
     z0 = np.array([1.0, 0.0, 0.0, 0.5, 0.0])
@@ -53,15 +54,10 @@ def test_ukf_matches_linear_kalman_filter_on_the_longitudinal_channel(rng):
         S = H @ Pk @ H.T + R
         K = Pk @ H.T / S
         x, Pk = x + (K * y).ravel(), Pk - K @ S @ K.T
-        if k % 2 == 0:  # the front beam sees the car ahead: gap = s_ahead - s - length
+        if k % 2 == 0:  # the front beam sees the car ahead (gap ~1.2 m, the walls 2.1 m): left out, the KF unchanged
             gap = ahead_s - truth[0] - P.length_m + rng.normal(0, 0.05)
             res = ukf.update_ranges({"front": gap}, AheadCar(2, ahead_s, var_ahead, 0.0, 0.0))
-            assert res.used == 1
-            H, R = np.array([[-1.0, 0.0]]), noise.gap_std_m**2 + var_ahead
-            y = gap - (ahead_s - P.length_m + H @ x)
-            S = H @ Pk @ H.T + R
-            K = Pk @ H.T / S
-            x, Pk = x + (K * y).ravel(), Pk - K @ S @ K.T
+            assert res.used == 0 and ukf.counters.front_on_car == k // 2 + 1
         np.testing.assert_allclose(ukf.mean[[0, 3]], x, atol=1e-6)
         np.testing.assert_allclose(ukf.cov[np.ix_([0, 3], [0, 3])], Pk, atol=1e-8)
 

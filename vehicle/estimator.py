@@ -2,8 +2,8 @@
 
 Models come from `shared.estimation` (the trainer's batched filter uses the same ones): `fx` in the
 prediction (driven by the command last applied), `hx_imu` for the IMU, `hx_ranges` for the ultrasonic
-ranges to the walls and `hx_gap` for the front range when the belief of the car ahead says it is that
-car the front sensor sees. Specifics of the car's filter:
+ranges to the walls; the front range is left out when the belief of the car ahead says it is that car the
+front sensor sees (`hx_gap`: the own pose is never taken from a peer's belief). Specifics of the car's filter:
 
 - s (on a closed track) and e_psi are circular: residuals wrap, sigma-point means are taken as the
   weighted mean of residuals about the central point, and the state is re-wrapped after every add.
@@ -78,7 +78,8 @@ class EstimatorCounters:
     range_updates: int = 0
     ranges_rejected: int = 0
     ranges_ambiguous: int = 0
-    gap_updates: int = 0
+    front_on_car: int = 0
+    """Front ranges left out of the update because the believed car ahead was nearer than the walls."""
     pd_repairs: int = 0
     zero_speed_updates: int = 0
     relocalisations: int = 0
@@ -352,8 +353,10 @@ class BeliefEstimator:
         return estimation.hx_ranges(z, self.arrays, walls, mounts, self.rays_per_beam)
 
     def update_ranges(self, ranges_m: dict[str, float], ahead: AheadCar | None = None) -> GateResult:
-        """Ultrasonic ranges by mount name. The front beam measures the gap to `ahead` when that car is
-        nearer than the wall the beam would otherwise see; every beam is gated on its own."""
+        """Ultrasonic ranges by mount name, each gated on its own. The front beam is left out when `ahead` is
+        nearer than the wall it would otherwise see: it measures that car, and the own pose comes from the own
+        sensors (a gap update tied each car's position to the belief of the car ahead; in a queue the errors ran
+        down the line, the last car's along-track belief 1.1 m off at NEES 170)."""
         names = [n for n in ranges_m if n in self.mounts]
         if not names:
             return GateResult(0, 0, float("nan"))
@@ -364,11 +367,14 @@ class BeliefEstimator:
         if ahead is not None and "front" in names:
             i = names.index("front")
             lap = self.arrays.total_length if self.arrays.closed else None
-            gap = estimation.hx_gap(sigmas, ahead.s_m, self.params.length_m, lap)
-            if gap[0] < sigmas_h[0, i]:
-                sigmas_h[:, i] = np.clip(gap, sensors.ULTRASONIC_MIN_M, sensors.ULTRASONIC_MAX_M)
-                R[i] = self.noise.gap_std_m**2 + ahead.var_s_m2
-                self.counters.gap_updates += 1
+            gap = estimation.hx_gap(sigmas[:1], ahead.s_m, self.params.length_m, lap)
+            if gap[0] < sigmas_h[0, i]:  # the beam sees the car ahead, not a wall: no news of the own pose
+                names.pop(i)
+                sigmas_h = np.delete(sigmas_h, i, axis=1)
+                R = np.delete(R, i)
+                self.counters.front_on_car += 1
+                if not names:
+                    return GateResult(0, 0, float("nan"))
         z = np.array([ranges_m[n] for n in names], dtype=np.float64)
         result = self._update(z, sigmas_h, sigmas, R, per_component_gate=True, max_spread=AMBIGUOUS_RANGE_STD_M)
         self.counters.range_updates += result.used

@@ -6,6 +6,8 @@ Belief state z = [s, d, e_psi, v, r] in the track frame of the car's path (share
 - IMU: body acceleration at the reference point and yaw rate (`hx_imu`).
 - Ultrasonic: ranges to the lane walls ray-cast from the believed pose (`hx_ranges`).
 - The car ahead: the front gap predicted from the neighbour's own (age-compensated) belief (`hx_gap`).
+  The car's UKF uses it only to tell that its front beam sees that car (the beam is then left out: the own
+  pose comes from the own sensors); the trainer's filter still updates on it (a known difference).
 """
 
 from __future__ import annotations

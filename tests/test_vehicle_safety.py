@@ -237,6 +237,8 @@ def test_the_imu_rejected_tick_after_tick_makes_the_estimator_inconsistent():
     inputs = b.guard_inputs(still)
     assert not inputs.estimator_consistent and b.monitor.inconsistent_events == 1
     assert SafetyGuard(LIM, TOY_CAR).reason_to_stop(inputs) == "estimator_inconsistent"
+    # the status names the check: a gyro reading 0 where the loop turns at v * kappa = 0.67 rad/s
+    assert b.monitor.view()["inconsistent_reasons"] == {"gyro": 1, "imu_gated": 1}  # and the gate refused it
 
 
 # ---------------------------------------------------------------------------------------------- the motor port

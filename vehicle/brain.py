@@ -127,6 +127,9 @@ class SafetyMonitor:
     range_obstacle_m: float | None = None
     range_closing_mps: float = 0.0
     inconsistent_events: int = 0
+    inconsistent_reasons: dict = field(default_factory=dict)
+    """Check -> ticks it failed while the estimator was judged inconsistent (accel, gyro, accel_bias, yaw_bias,
+    speed_unbacked, imu_gated): which of the IMU checks stops a car."""
     yaw_residuals: deque = field(default_factory=lambda: deque(maxlen=YAW_RESIDUAL_TICKS))
     """IMU yaw rate minus the kinematic yaw rate of the applied command (v * kappa), the last second of ticks."""
     accel_residuals: deque = field(default_factory=lambda: deque(maxlen=YAW_RESIDUAL_TICKS))
@@ -153,7 +156,9 @@ class SafetyMonitor:
         return {"range_obstacle_m": self.range_obstacle_m, "wall_min_m": round(self.wall_min_m, 3),
                 "wall_max_m": round(self.wall_max_m, 3), "front_implausible": self.front_implausible(),
                 "estimator_consistent": self.time_s >= self.inconsistent_until_s,
-                "inconsistent_events": self.inconsistent_events, "pose_suspect": self.suspect_from_m is not None,
+                "inconsistent_events": self.inconsistent_events,
+                "inconsistent_reasons": dict(self.inconsistent_reasons),
+                "pose_suspect": self.suspect_from_m is not None,
                 "relocalisations": self.relocalisations}
 
 
@@ -209,13 +214,16 @@ class CarBrain:
         if not sample.actuator_ok:
             est.inflate_speed(lim.actuator_speed_std_mps**2 * dt)
         if sample.imu_accel_xy is not None and sample.imu_gyro_z is not None:
-            mismatch = (self._imu_mismatch(sample) | self._yaw_biased(sample)
-                        | self._speed_unbacked(sample, dt, v_before))
+            checks = (self._imu_mismatch(sample), self._yaw_biased(sample) and "yaw_bias",
+                      self._speed_unbacked(sample, dt, v_before) and "speed_unbacked")  # each keeps its window
             result = est.update_imu(np.asarray(sample.imu_accel_xy), sample.imu_gyro_z, self.applied)
-            mon.imu_rejects_in_row = mon.imu_rejects_in_row + 1 if result.used == 0 or mismatch else 0
+            reasons = [r for r in (*checks, result.used == 0 and "imu_gated") if r]
+            mon.imu_rejects_in_row = mon.imu_rejects_in_row + 1 if reasons else 0
             if mon.imu_rejects_in_row >= lim.imu_reject_ticks:
                 if mon.time_s >= mon.inconsistent_until_s:
                     mon.inconsistent_events += 1
+                for r in reasons:
+                    mon.inconsistent_reasons[r] = mon.inconsistent_reasons.get(r, 0) + 1
                 if mon.suspect_from_m is None:  # from before the checks could see it (the 1-s means, 4 ticks)
                     mon.suspect_from_m = mon.odometer_log[0][1] if mon.odometer_log else mon.odometer_m
                 mon.inconsistent_until_s = mon.time_s + lim.inconsistent_hold_s
@@ -304,8 +312,9 @@ class CarBrain:
         mon.relocalisations += 1
         return True
 
-    def _imu_mismatch(self, sample: Sample) -> bool:
-        """The IMU disagrees with what the belief and the command predict it reads (before the update): the
+    def _imu_mismatch(self, sample: Sample) -> str | None:
+        """The IMU disagrees with what the belief and the command predict it reads (before the update; the name of
+        the check, or None): the
         along-track acceleration (limited as the motor limits it) or the yaw rate, beyond the config's bounds, or
         the acceleration on average over the last second beyond safety.imu_accel_bias_mps2. The mean catches a
         dead motor at a start: the command asks for a few tenths of a m/s^2 that never come, under the per-tick
@@ -317,9 +326,11 @@ class CarBrain:
         residuals.append(sample.imu_accel_xy[0] - accel)
         accel_biased = (len(residuals) == YAW_RESIDUAL_TICKS
                         and abs(sum(residuals)) > lim.imu_accel_bias_mps2 * YAW_RESIDUAL_TICKS)
-        return (abs(sample.imu_accel_xy[0] - accel) > lim.imu_accel_mismatch_mps2
-                or abs(sample.imu_gyro_z - float(pred[2])) > lim.imu_gyro_mismatch_radps
-                or accel_biased)
+        if abs(sample.imu_accel_xy[0] - accel) > lim.imu_accel_mismatch_mps2:
+            return "accel"
+        if abs(sample.imu_gyro_z - float(pred[2])) > lim.imu_gyro_mismatch_radps:
+            return "gyro"
+        return "accel_bias" if accel_biased else None
 
     def _speed_unbacked(self, sample: Sample, dt: float, v_before: float) -> bool:
         """The believed speed (predicted, before the IMU update) exceeds by more than

@@ -356,6 +356,24 @@ def test_a_dead_motor_at_a_start_from_standstill_makes_the_estimator_inconsisten
     assert first == -1
 
 
+
+def test_a_car_driving_round_a_loop_is_consistent_though_its_imu_reads_the_centripetal_term():
+    """The IMU sits ref_offset_m ahead of the rear axle, so in a loop it reads a_x = v' - ell r^2 (hx_imu). The
+    speed check integrated a_x alone: at 1 m/s round the 1.2 m loop it missed 0.18 m/s in 2 s and, with an IMU
+    bias of -0.02 m/s^2, called a car that drove as told `speed_unbacked` (clean fleet runs stopped cars for it)."""
+    b = brain()
+    v, kappa = 1.0, 1 / 1.2
+    truth = np.array([4.0, 0.0, 0.0, v, v * kappa])
+    b.estimator.reset(truth.copy(), np.diag([1e-4, 1e-4, 1e-4, 1e-4, 1e-4]))
+    rng = np.random.default_rng(1)
+    for _ in range(160):  # 8 s
+        b.applied = np.array([v, kappa])
+        a_x, _, r = estimation.hx_imu(truth, b.applied, TOY_CAR)
+        b.estimate(0.05, Sample(imu_accel_xy=[a_x - 0.02 + rng.normal(0.0, 0.05), v * r], imu_gyro_z=r,
+                                imu_age_s=0.01, ranges_age_s=0.05, device_health=dict(ALL_OK)))
+        assert b.guard_inputs(Sample(device_health=dict(ALL_OK))).estimator_consistent, b.monitor.inconsistent_reasons
+
+
 # ---------------------------------------------------------------------------------------------- re-localisation
 
 

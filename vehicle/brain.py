@@ -341,7 +341,10 @@ class CarBrain:
         emulated world stretches the integral either way during a hard brake or a start, never this way when
         the motor pushes."""
         window = self.monitor.speed_window
-        window.append((v_before, sample.imu_accel_xy[0] * dt))
+        # dv/dt = a_x + ell r^2: the IMU sits ell ahead of the rear axle and reads the centripetal -ell r^2 too
+        # (hx_imu). Without it a car in a loop (r 0.75 rad/s) lost 0.15 m/s of its integral in 2 s, and clean runs
+        # stopped cars 40-400 ticks for `speed_unbacked`.
+        window.append((v_before, (sample.imu_accel_xy[0] + self.params.ref_offset_m * sample.imu_gyro_z ** 2) * dt))
         if len(window) < SPEED_WINDOW_TICKS:
             return False
         v = float(self.estimator.mean[3])

@@ -25,7 +25,7 @@ SCENARIO = ROOT / "vehicle" / "hil_sim" / "fault_scenarios" / "imu_stuck.toml"
 DRIVE_S = 30
 FAULT_S = 60
 
-pytestmark = [pytest.mark.fleet, pytest.mark.timeout(360)]
+pytestmark = [pytest.mark.fleet, pytest.mark.timeout(600)]
 
 
 def processes_mentioning(text: str) -> list[int]:
@@ -41,12 +41,18 @@ def processes_mentioning(text: str) -> list[int]:
     return out
 
 
+def wall_limit_s(drive_s: float) -> float:
+    """Wall time a run may take: lockstep drives every emulated second whatever the host's speed, so a loaded host
+    takes longer, it does not drive less (5 cars at a real-time factor of 0.2 took over 260 s for 60 s here)."""
+    return 7.0 * drive_s + 120.0
+
+
 def run_fleet(tmp_path: pathlib.Path, *extra: str, cars: int = 5, drive_s: float = DRIVE_S) -> tuple[int, dict, str]:
     run_dir = tmp_path / "run"
     report = tmp_path / "fleet.json"
     cmd = [str(HIL), "fleet", "--cars", str(cars), "--duration", str(drive_s), "--no-live", "--no-record",
            "--run-dir", str(run_dir), "--report", str(report), "--plot", str(tmp_path / "fleet.png"), *extra]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=drive_s + 200, cwd=ROOT)
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=wall_limit_s(drive_s), cwd=ROOT)
     assert report.exists(), proc.stdout + proc.stderr
     assert processes_mentioning(str(run_dir / "car")) == [], "runtime processes left behind"
     return proc.returncode, json.loads(report.read_text()), proc.stdout + proc.stderr
@@ -164,7 +170,7 @@ def test_fleet_link_loss_and_delay_act_in_the_runtimes_receive_path(tmp_path):
     cmd = [str(HIL), "fleet", "--cars", "3", "--duration", str(FAULT_S), "--no-live", "--no-record",
            "--controller", "cacc", "--faults", str(SCENARIO.parent / "lossy_links.toml"), "--run-dir", str(run_dir),
            "--report", str(tmp_path / "r.json")]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=FAULT_S + 200, cwd=ROOT)
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=wall_limit_s(FAULT_S), cwd=ROOT)
     assert proc.returncode == 0, proc.stdout + proc.stderr  # every car answered to the end, and no contact
     report = json.loads((tmp_path / "r.json").read_text())
     assert_no_contact(report, FAULT_S)

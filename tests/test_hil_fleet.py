@@ -183,10 +183,11 @@ def test_fleet_link_loss_and_delay_act_in_the_runtimes_receive_path(tmp_path):
         assert 0.07 < lost / total < 0.2, (car, c["messages"])
 
 
-def start_small_fleet(tmp_path: pathlib.Path) -> tuple[subprocess.Popen, pathlib.Path]:
+def start_small_fleet(tmp_path: pathlib.Path, record: bool = False) -> tuple[subprocess.Popen, pathlib.Path]:
     """A two-car fleet with a long duration; returns once both runtimes run and the launcher is driving."""
     run_dir = tmp_path / "run"
-    proc = subprocess.Popen([str(HIL), "fleet", "--cars", "2", "--duration", "120", "--no-live", "--no-record",
+    proc = subprocess.Popen([str(HIL), "fleet", "--cars", "2", "--duration", "120", "--no-live",
+                             *([] if record else ["--no-record"]),
                              "--controller", "cacc", "--run-dir", str(run_dir), "--report", str(tmp_path / "r.json")],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
     deadline = time.monotonic() + 60
@@ -216,3 +217,38 @@ def test_interruptions_stop_and_reap_everything(tmp_path, what):
     else:
         assert proc.returncode == 4, out
         assert "runtime exited" in report["run"]["end_reason"]
+
+
+def test_a_runtime_killed_with_sigkill_loses_at_most_a_second_of_its_log(tmp_path):
+    """The recorder flushes at least every record.flush_period_s (0.5 s): a car whose runtime is killed outright
+    keeps a readable MCAP log whose last tick is at most 1 s older than the kill (in the world's clock, which
+    the runtime stamps its records with)."""
+    from marlcc.vehicle.recorder import read_log
+    from marlcc.vehicle.simclock import ClockReader
+
+    proc, run_dir = start_small_fleet(tmp_path, record=True)
+
+    def ticks() -> list[dict]:
+        logs = list((run_dir / "logs").glob("car0-*.mcap"))
+        return [rec for topic, rec in read_log(logs[0]) if topic == "/tick"] if logs else []
+
+    try:
+        deadline = time.monotonic() + 60
+        while len(ticks()) < 60 and time.monotonic() < deadline:  # 3 s of driving on the record
+            time.sleep(0.5)
+        runtime = processes_mentioning(str(run_dir / "car0.toml"))
+        assert len(runtime) == 1
+        clock = ClockReader(run_dir / "clock")
+        killed_at = clock.wall()
+        os.kill(runtime[0], signal.SIGKILL)
+        clock.close()
+        proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    recorded = ticks()
+    assert len(recorded) >= 60
+    last = max(t["wall_s"] for t in recorded)
+    print(f"SIGKILL: {len(recorded)} ticks on record, the last {killed_at - last:.3f} s before the kill")
+    assert -0.1 <= killed_at - last <= 1.0, (killed_at, last)  # (a tick may land between the read and the kill)

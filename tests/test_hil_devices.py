@@ -167,9 +167,9 @@ def test_motor_commands_drive_the_world_and_time_out_to_neutral(world):
         assert world.command[0] == pytest.approx([1.2, kappa], rel=0.02)
         emu.poll(0.4)
         assert emu.output[0] == pytest.approx(1.2, abs=0.002)
-        emu.poll(0.6)  # no command for 0.6 s > the Maestro's serial timeout
-        assert list(emu.output) == [0.0, 0.0] and emu.timeouts == 1
-        assert list(world.command[0]) == [0.0, 0.0]
+        emu.poll(0.6)  # no command for 0.6 s > the Maestro's serial timeout: throttle home, steering held
+        assert emu.output == pytest.approx([0.0, 0.1], abs=0.002) and emu.timeouts == 1
+        assert world.command[0] == pytest.approx([0.0, kappa], rel=0.02)
     finally:
         os.close(fd)
         emu.port.close()

@@ -207,7 +207,13 @@ def test_a_failed_motor_write_is_an_actuator_fault_and_the_belief_stops_trusting
     var = b.estimator.cov[3, 3]
     b.estimate(0.05, blind)
     assert b.estimator.cov[3, 3] >= var + LIM.actuator_speed_std_mps**2 * 0.05  # inflated every tick
-    assert np.array_equal(b.applied, np.zeros(2))  # past the Maestro's timeout its outputs are neutral
+    assert np.array_equal(b.applied, np.zeros(2))  # past the Maestro's timeout its throttle is neutral
+    turning = brain()
+    turning.applied = np.array([0.8, 0.3])
+    turning.estimate(0.05, sample_ok)
+    for _ in range(int(LIM.actuator_timeout_s / 0.05) + 2):
+        turning.estimate(0.05, failed)
+    assert np.array_equal(turning.applied, [0.0, 0.3])  # ... and its steering holds (home mode Ignore)
 
 
 def test_a_stopped_car_keeps_its_belief_still_with_zero_speed_odometry():

@@ -207,7 +207,7 @@ class CarBrain:
             mon.last_actuator_ok_s = mon.time_s
             self.written = self.applied.copy()
         elif mon.time_s - mon.last_actuator_ok_s > lim.actuator_timeout_s:
-            self.written = np.zeros(2)  # the Maestro's serial timeout has sent its outputs home
+            self.written = np.array([0.0, self.written[1]])  # the Maestro's timeout: throttle home, steering held
         self.applied = self.written
         s_before, v_before = float(est.mean[0]), float(est.mean[3])
         est.predict(dt, self.applied)

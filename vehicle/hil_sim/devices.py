@@ -37,7 +37,9 @@ BACKLOG_S = 1.0
 line discipline buffers 4096 bytes, 1.2 s of the IMU's 3,300 bytes/s, so a runtime that reads late by up to
 about a second loses nothing on a real car; 0.25 s here made a busy host's cars lose IMU frames a real car keeps."""
 MAESTRO_TIMEOUT_S = 0.5
-"""The Maestro's serial timeout setting: no valid command for this long -> outputs go home (neutral)."""
+"""The Maestro's serial timeout setting: no valid command for this long -> the throttle goes home (neutral) and
+the steering holds its last target (its channel's home mode set to Ignore, README: a car in a loop whose wheels
+went straight on a lost link drove into the outer wall)."""
 _BITS_PER_BYTE = 10  # 8N1: start + 8 data + stop
 
 
@@ -188,7 +190,8 @@ class MotorEmulator:
 
     The pulses are converted with the car's calibration into a speed set-point and a steering angle
     (the world applies them through the actuator lag). With no valid command for `timeout_s` the
-    outputs go home (neutral), as the real controller's serial timeout does. Faults act on the bytes
+    throttle goes home (neutral) and the steering holds (home mode Ignore), as the real controller's serial
+    timeout does. Faults act on the bytes
     (garbage, intermittent: the line drops out) and on the outputs (stuck, wrong, slow, delayed, off).
     """
 
@@ -239,8 +242,11 @@ class MotorEmulator:
             self.timeouts += 1
         self._timed_out = timed_out
         active = self.injector.active(now)
-        if timed_out or "off" in active:
+        if "off" in active:
             self.output = np.zeros(2)
+            return
+        if timed_out:
+            self.output = np.array([0.0, self.output[1]])
             return
         if "stuck" in active:  # the outputs freeze where they were at the onset
             return

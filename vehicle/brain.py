@@ -313,8 +313,8 @@ class CarBrain:
         return True
 
     def _imu_mismatch(self, sample: Sample) -> str | None:
-        """The IMU disagrees with what the belief and the command predict it reads (before the update; the name of
-        the check, or None): the
+        """The name of the check (accel, gyro, accel_bias; None: none) by which the IMU disagrees with what the
+        belief and the command predict it reads (before the update): the
         along-track acceleration (limited as the motor limits it) or the yaw rate, beyond the config's bounds, or
         the acceleration on average over the last second beyond safety.imu_accel_bias_mps2. The mean catches a
         dead motor at a start: the command asks for a few tenths of a m/s^2 that never come, under the per-tick

@@ -9,7 +9,7 @@ from marlcc.shared import estimation, sensors
 from marlcc.shared import track as tracks
 from marlcc.shared.model import TOY_CAR
 from marlcc.shared.track import Segment, Track
-from marlcc.vehicle.estimator import CHI2_999, AheadCar, BeliefEstimator
+from marlcc.vehicle.estimator import CHI2_999, BeliefEstimator
 
 P = TOY_CAR
 DT = 0.05
@@ -39,7 +39,6 @@ def test_ukf_matches_linear_kalman_filter_on_the_longitudinal_channel(rng):
     F = np.stack([f2(np.eye(2)[i]) - c for i in range(2)], axis=1)
     x, Pk = z0[[0, 3]].copy(), P0[np.ix_([0, 3], [0, 3])].copy()
     truth = np.array([1.0, 0.5])
-    var_ahead = 0.02**2
     for k in range(60):
         ahead_s = 2.6 + 0.7 * k * DT  # a leader whose (fused) position is known; gap ~1.2 m < the walls' 2.1 m
         truth = f2(truth)
@@ -56,7 +55,7 @@ def test_ukf_matches_linear_kalman_filter_on_the_longitudinal_channel(rng):
         x, Pk = x + (K * y).ravel(), Pk - K @ S @ K.T
         if k % 2 == 0:  # the front beam sees the car ahead (gap ~1.2 m, the walls 2.1 m): left out, the KF unchanged
             gap = ahead_s - truth[0] - P.length_m + rng.normal(0, 0.05)
-            res = ukf.update_ranges({"front": gap}, AheadCar(2, ahead_s, var_ahead, 0.0, 0.0))
+            res = ukf.update_ranges({"front": gap}, ahead_s)
             assert res.used == 0 and ukf.counters.front_on_car == k // 2 + 1
         np.testing.assert_allclose(ukf.mean[[0, 3]], x, atol=1e-6)
         np.testing.assert_allclose(ukf.cov[np.ix_([0, 3], [0, 3])], Pk, atol=1e-8)

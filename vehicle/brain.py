@@ -43,7 +43,7 @@ from marlcc.shared import estimation, sensors
 from marlcc.shared.model import curvature_from_steering
 from marlcc.vehicle import control, features
 from marlcc.vehicle.config import CarConfig
-from marlcc.vehicle.estimator import AheadCar, BeliefEstimator
+from marlcc.vehicle.estimator import BeliefEstimator
 from marlcc.vehicle.peers import FusedNeighbour, fuse_neighbour
 from marlcc.vehicle.policy import OnnxPolicy
 from marlcc.vehicle.safety import GuardedCommand, GuardInputs, SafetyGuard
@@ -379,11 +379,10 @@ class CarBrain:
         return (abs(sample.imu_gyro_z) < lim.quiet_gyro_radps
                 and max(abs(a) for a in sample.imu_accel_xy) < lim.quiet_accel_mps2)
 
-    def _ahead_for_estimator(self, dt: float) -> AheadCar | None:
+    def _ahead_for_estimator(self, dt: float) -> float | None:
+        """Along-track position of the believed car ahead at the end of this tick (None: none)."""
         a = self.ahead
-        if a.car_id is None:
-            return None
-        return AheadCar(a.car_id, a.s_m + a.speed_mps * dt, a.var_s_m2, a.speed_mps, a.accel_mps2)
+        return None if a.car_id is None else a.s_m + a.speed_mps * dt
 
     def valid(self) -> bool:
         return self.estimator.is_valid(self.cfg.safety.max_position_std_m)

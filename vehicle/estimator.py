@@ -42,20 +42,6 @@ WALLS_REUSE_M = 0.15
 WALLS_REUSE_RAD = 0.05
 
 
-@dataclass(frozen=True)
-class AheadCar:
-    """What the fused neighbour beliefs say about the car ahead on the same path."""
-
-    car_id: int
-    s_m: float
-    """Its age-compensated along-track position (may be beyond the lap end; wrapped by hx_gap)."""
-    var_s_m2: float
-    """Variance of that position (its own belief + age inflation)."""
-    speed_mps: float
-    accel_mps2: float
-    """Its intended along-track acceleration (from its message)."""
-
-
 @dataclass
 class GateResult:
     """Outcome of one measurement update."""
@@ -352,9 +338,10 @@ class BeliefEstimator:
             return np.full((len(z), len(mounts)), sensors.ULTRASONIC_MAX_M)
         return estimation.hx_ranges(z, self.arrays, walls, mounts, self.rays_per_beam)
 
-    def update_ranges(self, ranges_m: dict[str, float], ahead: AheadCar | None = None) -> GateResult:
-        """Ultrasonic ranges by mount name, each gated on its own. The front beam is left out when `ahead` is
-        nearer than the wall it would otherwise see: it measures that car, and the own pose comes from the own
+    def update_ranges(self, ranges_m: dict[str, float], ahead_s_m: float | None = None) -> GateResult:
+        """Ultrasonic ranges by mount name, each gated on its own. The front beam is left out when the car ahead
+        (at along-track position ahead_s_m from the fused beliefs; None: none) is nearer than the wall it would
+        otherwise see: it measures that car, and the own pose comes from the own
         sensors (a gap update tied each car's position to the belief of the car ahead; in a queue the errors ran
         down the line, the last car's along-track belief 1.1 m off at NEES 170)."""
         names = [n for n in ranges_m if n in self.mounts]
@@ -364,10 +351,10 @@ class BeliefEstimator:
         sigmas_h = self.expected_ranges(sigmas, names)
         self.expected_wall_range = dict(zip(names, sigmas_h[0].tolist(), strict=True))
         R = np.full(len(names), self.noise.range_std_m**2)
-        if ahead is not None and "front" in names:
+        if ahead_s_m is not None and "front" in names:
             i = names.index("front")
             lap = self.arrays.total_length if self.arrays.closed else None
-            gap = estimation.hx_gap(sigmas[:1], ahead.s_m, self.params.length_m, lap)
+            gap = estimation.hx_gap(sigmas[:1], ahead_s_m, self.params.length_m, lap)
             if gap[0] < sigmas_h[0, i]:  # the beam sees the car ahead, not a wall: no news of the own pose
                 names.pop(i)
                 sigmas_h = np.delete(sigmas_h, i, axis=1)

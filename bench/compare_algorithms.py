@@ -74,6 +74,7 @@ def train_run(scenario: str, algorithm: str, seed: int, a: argparse.Namespace) -
             "--torch-threads", str(a.threads), "--no-tensorboard", "--quiet", "--eval-every", str(a.eval_every),
             "--eval-episodes", str(a.val_episodes), "--eval-seed", str(VALIDATION_SEED)]
     argv += [x for k, v in kwargs.items() for x in ("--env", f"{k}={json.dumps(v)}")]
+    argv += a.train_arg
     cli.main(argv + (["--resume"] if ckpt.exists() else []))
     return run_dir
 
@@ -107,6 +108,9 @@ def main() -> None:
     p.add_argument("--env", nargs="+", default=list(DEFAULT_ENV), metavar="SCENARIO:KEY=JSON",
                    help=f"scenario keywords (default: {' '.join(DEFAULT_ENV)})")
     p.add_argument("--threads", type=int, default=1, help="torch threads per training run")
+    p.add_argument("--train-arg", action="append", default=[], metavar="FLAG",
+                   help="one more `marlcc-train train` argument for every run, e.g. --train-arg=--no-learn-lateral "
+                        "(the shipped policy's setting); repeat for more")
     p.add_argument("--runs-root", type=pathlib.Path, default=pathlib.Path("runs/compare"))
     p.add_argument("--json", type=pathlib.Path)
     p.add_argument("--png", type=pathlib.Path)
@@ -144,7 +148,7 @@ def main() -> None:
         return "n/a" if s["mean"] is None else f"{s['mean']:.{digits}f} +- {s['std']:.{digits}f}"
 
     print(f"\n{a.budget:,} frames per run, seeds {a.seeds}, {a.eval_episodes} evaluation episodes per seed, "
-          f"env {' '.join(a.env)}")
+          f"env {' '.join(a.env)}, train args {' '.join(a.train_arg)}")
     print(f"{'scenario':<9}{'method':<8}{'return':>22}{'frames to 95%':>24}{'episodes to 95%':>20}"
           f"{'collisions/ep':>18}{'spacing RMS m':>18}")
     for r in rows:
@@ -157,6 +161,7 @@ def main() -> None:
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps({"budget": a.budget, "seeds": a.seeds, "env": a.env, "envs": a.envs,
+                                      "train_args": a.train_arg,
                                       "steps": a.steps, "eval_episodes": a.eval_episodes,
                                       "validation": {"seed": VALIDATION_SEED, "episodes": a.val_episodes,
                                                      "cacc": references}, "rows": rows}, indent=2))

@@ -1,6 +1,7 @@
 """The CTDE PPO learner: rewards per algorithm, GAE, checkpoints, and a short run that learns."""
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -179,9 +180,9 @@ def test_the_value_loss_is_not_clipped_away_in_training():
     assert max(first) < 0.01, first  # before the fix, 82-98 % of the first minibatch was clipped out
 
 
-def test_marlcc_credits_add_up_to_the_team_advantage():
-    """Shapley credits plus the equally split residual sum to the team-task advantage; the private advantages
-    come on top; human agents (mask False) get nothing."""
+def _marlcc_advantages_with(credit: Callable[[torch.Tensor], torch.Tensor] | None):
+    """MARL-CC's advantages on a 3-car platoon (car 2 human) after 3 iterations, with the Shapley credit
+    replaced by credit(team-task advantage [T, E]) -> [T, E, N] (None: the learner's own critic)."""
     env = LinePlatoon(num_envs=8, num_agents=3, seed=1)
     env.learning_mask[:, 2] = False
     learner = ppo.Learner(small_args(num_envs=8, num_steps=20, total_env_steps=8 * 20 * 10), env=env)
@@ -189,11 +190,37 @@ def test_marlcc_credits_add_up_to_the_team_advantage():
         learner.iterate()
     rollout, nxt = learner.collect()
     adv_h, _ = ppo.compute_gae(rollout.rewards, rollout.values, rollout.dones, nxt, 0.99, 0.95, rollout.bootstrap)
-    out, stats = learner.advantages(rollout, adv_h)
     mask = rollout.mask
     task = (adv_h[..., 0] * mask).sum(-1) / mask.sum(-1)
-    team = ((out - adv_h[..., 1]) * mask).sum(-1)
-    assert torch.allclose(team, task, atol=1e-4)
+    if credit is not None:
+        learner.shapley_credit = lambda r: torch.where(r.mask, credit(task), torch.zeros_like(r.mask, dtype=task.dtype))
+    out, stats = learner.advantages(rollout, adv_h)
+    return learner, rollout, out - adv_h[..., 1], task, stats
+
+
+def test_marlcc_gives_every_learner_the_unexplained_team_advantage_in_full():
+    """A critic that explains nothing leaves each learner the whole team-task advantage (MAPPO's signal), not
+    1/n of it: an equal split weighed a car's own fuel cost n times its part of the task (the ring learners
+    slowed to 3.1 m/s)."""
+    _, rollout, own, task, stats = _marlcc_advantages_with(lambda t: torch.zeros(*t.shape, 3))
+    learners = rollout.mask
+    assert stats["credit_weight"] == 0.0
+    assert torch.allclose(own[learners], task.unsqueeze(-1).expand_as(own)[learners], atol=1e-5)
+
+
+def test_marlcc_credits_that_explain_the_team_advantage_replace_it():
+    """Credits that explain the team-task advantage exactly (here 3/4 to car 0, 1/4 to car 1) are what each
+    learner gets, they sum to the team's, and the human (mask False) gets nothing from the critic."""
+    _, rollout, own, task, stats = _marlcc_advantages_with(
+        lambda t: torch.stack([0.75 * t, 0.25 * t, torch.zeros_like(t)], -1))
+    assert abs(stats["credit_weight"] - 1.0) < 1e-4
+    assert torch.allclose(own[..., 0], 0.75 * task, atol=1e-4)
+    assert torch.allclose(own[..., 1], 0.25 * task, atol=1e-4)
+    assert torch.allclose(own[..., :2].sum(-1), task, atol=1e-4)
+
+
+def test_marlcc_shapley_credit_scores_learners_only():
+    learner, rollout, _, _, stats = _marlcc_advantages_with(None)
     phi = learner.shapley_credit(rollout)
     assert (phi[..., 2] == 0).all() and phi[..., :2].abs().mean() > 0
     assert "q_loss" in stats and math.isfinite(stats["credit_explained_variance"])

@@ -11,8 +11,8 @@ without the learners' private costs, p_i: agent i's own jerk and fuel cost, n: l
 
 | algorithm  | value streams (critic heads)      | advantage of agent i                                           |
 | ---------- | --------------------------------- | -------------------------------------------------------------- |
-| marlcc     | T_task (shared), -p_i / N (own)    | w phi_i + (A_task - w sum_j phi_j) / n + A_private_i           |
-| marlcc --no-shapley | the same                  | A_task / n + A_private_i                                       |
+| marlcc     | T_task (shared), -p_i / N (own)    | w phi_i + (A_task - w sum_j phi_j) + A_private_i               |
+| marlcc --no-shapley | the same                  | A_task + A_private_i                                           |
 | mappo      | T (shared)                        | A_team                                                         |
 | ippo       | agent i's local reward             | A_local_i                                                      |
 
@@ -23,9 +23,15 @@ Q-values, after SQDDPG / SHAQ). The coalitions are batched critic evaluations (e
 Carlo with K permutations, or neighbourhood-factorised). The critic is fitted to the GAE team-task
 advantages of earlier iterations before it scores this one (held out, so it cannot fit this rollout's
 noise), and its credits count as far as they predict this rollout's sampled team advantages (their
-least-squares weight, in [0, 1]: an uninformative critic leaves the equal split); the rest of the sampled
-team advantage is split equally, so the advantages of the agents sum to the team's. The private costs
-depend on the agent's own action alone and are paid to it directly.
+least-squares weight, in [0, 1]); the rest of the sampled team advantage, which the critic does not
+explain, goes to every learner in full, as MAPPO's team advantage does (an uninformative critic leaves
+MAPPO's signal). The private costs depend on the agent's own action alone and are paid to it directly.
+
+Both parts are in the units of the team's mean reward, so an agent weighs its own contribution to the
+team's task (phi_i, or its part of the unexplained remainder) against its own cost (p_i / N) as the team
+does. Splitting the remainder equally (/ n) would keep the credits summing to the team's advantage but
+weigh each agent's own cost n times its task contribution: on the ring (n = 15 learners) the learners
+were paid to save fuel by driving 3.1 m/s where CACC drives 5.4.
 
 Episodes are episodic: a collision ends the return (no bootstrap), the time limit bootstraps from the
 value of the true last observation (`info["final_obs"]`). `--no-belief` and `--no-dgc` are passed to
@@ -171,8 +177,8 @@ class Args:
     q_epochs: int = 4
     """passes of the action-value critic's regression over each rollout"""
     credit_residual: float = 1.0
-    """weight of the part of the sampled team advantage the action-value critic does not explain, split equally
-    (1: the advantages sum to the team's; 0: pure Shapley Q-value credit, as SQDDPG)"""
+    """weight of the part of the sampled team advantage the action-value critic does not explain, which every
+    learner gets in full (1: as MAPPO's team advantage; 0: pure Shapley Q-value credit, as SQDDPG)"""
     no_shapley: bool = False
     """ablation: marlcc with the team reward split equally instead of by Shapley credit"""
     no_belief: bool = False
@@ -699,7 +705,7 @@ class Learner:
         task = (adv[..., 0] * mask).sum(-1) / n  # [T, E] the team-task advantage (mean of the learners' estimates)
         private = adv[..., 1]
         if not self.uses_shapley:
-            return (task / n).unsqueeze(-1) + private, {}
+            return task.unsqueeze(-1) + private, {}
         phi = self.shapley_credit(rollout)
         has = mask.any(-1)
         explained = phi.sum(-1)
@@ -713,7 +719,7 @@ class Learner:
             else torch.zeros((), device=task.device)
         phi = weight * phi
         residual = task - phi.sum(-1)
-        out = phi + (self.args.credit_residual * residual / n).unsqueeze(-1) + private
+        out = phi + (self.args.credit_residual * residual).unsqueeze(-1) + private
         stats = {"credit_explained_variance": ev, "credit_weight": float(weight),
                  "credit_abs_mean": phi[mask].abs().mean().item()}
         stats.update(self.fit_action_critic(rollout, task))

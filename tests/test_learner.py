@@ -110,6 +110,27 @@ def test_reward_streams_by_algorithm(algorithm):
         assert torch.allclose(r[..., 0] + r[..., 1].sum(-1, keepdim=True), result.team_reward.unsqueeze(1))
 
 
+def test_marlcc_pays_each_car_the_reward_terms_named_its_own():
+    """--own-terms: the named terms go to each learner's own stream, the rest (and the humans' terms) stay in the
+    team's task stream; the two still add up to the team reward."""
+    env = LinePlatoon(num_envs=4, num_agents=3)
+    learner = ppo.Learner(small_args(num_envs=4, own_terms=("track", "fuel")), env=env)
+    result = env.step(torch.rand(4, 3, 2) * 2 - 1)
+    gen = torch.Generator().manual_seed(0)
+    terms = {name: torch.randn(4, 3, generator=gen) for name in ("track", "fuel", "spacing")}
+    result.reward = sum(terms.values())
+    result.team_reward = result.reward.mean(-1)
+    result.info["reward_terms"] = terms
+    mask = torch.tensor([[True, True, False]] * 4)
+    r = learner.reward_streams(result, mask)
+    own = torch.where(mask, terms["track"] + terms["fuel"], torch.zeros(4, 3))
+    assert torch.allclose(r[..., 1], own / 3)
+    assert torch.allclose(r[..., 0] + r[..., 1].sum(-1, keepdim=True), result.team_reward.unsqueeze(1))
+    learner.args.own_terms = ("track", "speed")
+    with pytest.raises(ValueError, match="speed"):
+        learner.reward_streams(result, mask)
+
+
 def test_a_human_pays_no_private_cost_to_the_learners():
     env = LinePlatoon(num_envs=2, num_agents=3)
     learner = ppo.Learner(small_args(num_envs=2), env=env)

@@ -179,6 +179,10 @@ class Args:
     credit_residual: float = 1.0
     """weight of the part of the sampled team advantage the action-value critic does not explain, which every
     learner gets in full (1: as MAPPO's team advantage; 0: pure Shapley Q-value credit, as SQDDPG)"""
+    own_terms: tuple[str, ...] = ("jerk", "fuel")
+    """reward terms MARL-CC pays each car directly (its own value stream) instead of through the team's task
+    stream: terms that are functions of the car's own motion (of trainer.sim.rewards: track, progress, jerk,
+    fuel); the rest (spacing, headway, crossing, collision) are the interaction the coalition game shares"""
     no_shapley: bool = False
     """ablation: marlcc with the team reward split equally instead of by Shapley credit"""
     no_belief: bool = False
@@ -644,11 +648,22 @@ class Learner:
         if self.args.algorithm == "mappo":
             return result.team_reward.view(-1, 1, 1).expand(*result.reward.shape, 1)
         n_all = result.reward.shape[-1]
-        private = result.info.get("private_cost")
-        private = torch.zeros_like(result.reward) if private is None else private
+        private = self.own_cost(result)
         private = torch.where(mask, private, torch.zeros_like(private)) / n_all
         task = (result.team_reward + private.sum(-1)).unsqueeze(-1).expand_as(private)
         return torch.stack([task, -private], dim=-1)
+
+    def own_cost(self, result: StepResult) -> torch.Tensor:
+        """[E, N] minus the sum of each car's own reward terms (`Args.own_terms`; the env's `private_cost`, jerk
+        and fuel, where it reports no terms)."""
+        terms = result.info.get("reward_terms")
+        if terms is not None:
+            unknown = sorted(set(self.args.own_terms) - set(terms))
+            if unknown:
+                raise ValueError(f"own_terms {unknown} are not reward terms of this env; it has {sorted(terms)}")
+            return -sum((terms[t] for t in self.args.own_terms), torch.zeros_like(result.reward))
+        private = result.info.get("private_cost")
+        return torch.zeros_like(result.reward) if private is None else private
 
     def shapley_credit(self, rollout: Rollout) -> torch.Tensor:
         """[T, E, N] phi_i of the action-value critic's coalition game (see the top), zero for non-learners."""

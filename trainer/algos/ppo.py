@@ -184,7 +184,7 @@ class Args:
     stream: terms that are functions of the car's own motion (of trainer.sim.rewards: track, progress, jerk,
     fuel); the rest (spacing, headway, crossing, collision) are the interaction the coalition game shares"""
     no_shapley: bool = False
-    """ablation: marlcc with the team reward split equally instead of by Shapley credit"""
+    """ablation: marlcc without Shapley credit: each learner gets the team-task advantage in full, plus its own costs"""
     no_belief: bool = False
     """ablation: the simulator gives raw latest measurements instead of filtered beliefs"""
     no_dgc: bool = False
@@ -998,7 +998,7 @@ class Learner:
         if a.algorithm != "marlcc":
             credit = {"mappo": "team reward", "ippo": "local reward"}[a.algorithm]
         elif a.no_shapley:
-            credit = "equal split + private costs"
+            credit = "team task + own costs"
         else:
             method = shapley.resolve_method(a.shapley_method, self.env.num_agents)
             credit = f"shapley-q {method}" + (f" K={a.shapley_samples}" if method == "mc" else "") + \

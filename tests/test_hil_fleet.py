@@ -127,8 +127,10 @@ def test_fleet_front_beam_off_and_motor_off_end_in_controlled_stops_without_cont
     """Car 4's Maestro outputs neutral from 10 s to 20 s (its writes still go out: only the IMU can tell), car 2's
     front range finder dies at 30 s. Both stop under control; nobody touches anybody. That car 4 drives on once
     its motor is back is not checked: the re-localisation brings it back in some runs, in others it ends the run
-    in front_fault (a stopped car, safe but not available; README, issue 10). Car 4 often waits at the crossing
-    when its motor dies and is told to start with a dead motor: the IMU's integrated speed must catch that."""
+    stopped in pose_suspect or front_fault (safe but not available; README, issue 10). Before pose_suspect it
+    could drive on a belief that ran ahead while it stood; one CI run ended with it in the wall. Car 4 often waits
+    at the crossing when its motor dies and is told to start with a dead motor: the IMU's integrated speed must
+    catch that."""
     code, report, log = run_fleet(tmp_path, "--controller", "cacc", "--fault", "4.motor=off@10-20",
                                   "--fault", "2.ultrasonic.front=off@30", drive_s=FAULT_S)
     assert code == 0, log

@@ -81,6 +81,7 @@ def test_a_dead_front_beam_crawls_then_stops_the_car():
     (healthy(starting=True), "starting"),
     (healthy(actuator_ok=False), "actuator_fault"),
     (healthy(estimator_consistent=False), "estimator_inconsistent"),
+    (healthy(pose_verified=False), "pose_suspect"),
     (healthy(imu_ok=False), "imu_fault"),
     (healthy(lateral_ok=False), "ranges_fault"),
 ])
@@ -438,6 +439,30 @@ def test_a_beam_that_sees_through_the_walls_without_an_inconsistency_stays_impla
     stand(b, sample, 4.0)
     assert b.monitor.relocalisations == 0 and abs(b.estimator.mean[0] - 9.2) < 0.1  # the gate keeps the rest out
     assert b.monitor.front_implausible() and b.guard_state.counts["front_fault"] > 0
+
+
+@pytest.mark.parametrize("found", [True, False])
+def test_a_car_whose_pose_is_suspect_stays_stopped_until_it_has_relocalised(found):
+    """The estimator's inconsistency hold has run out, but the belief ran on while the car stood: the car does not
+    drive on that belief (a CI run drove one into a wall) until the ranges have placed it again. 1.26 m: they
+    place it (8.4 m); 2.6 m: no pose within reach explains the front beam, so the car stays stopped."""
+    b, sample = standing_on_the_straight(9.2, 1.26 if found else 2.6, suspect=True)
+    b.guard_state.last_speed_mps = 0.5
+    states, speeds = [], []
+    for _ in range(int(4.0 / 0.05)):
+        b.estimate(0.05, sample)
+        b.fuse([], 100.0, sample)
+        cmd = b.guard(b.linearize(None, np.array([1.0, 0.0]), "cacc"), sample, 0.05)
+        states.append(cmd.state)
+        speeds.append(cmd.speed_mps)
+        if b.monitor.relocalisations:
+            break
+    assert b.monitor.time_s >= b.monitor.inconsistent_until_s  # no inconsistency holds it
+    assert states[0] == "pose_suspect" and speeds[0] < 0.5 and max(speeds[20:-1]) == 0.0
+    if found:  # from the tick it is placed again, it may drive
+        assert b.monitor.relocalisations == 1 and states[-1] == "ok" and speeds[-1] > 0.0
+    else:
+        assert set(states) == {"pose_suspect"} and len(states) == 80 and speeds[-1] == 0.0
 
 
 @pytest.mark.parametrize("front", [0.3, 2.6])

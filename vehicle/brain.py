@@ -506,6 +506,7 @@ class CarBrain:
                                           for d in lateral),
             actuator_ok=sample.actuator_ok,
             estimator_consistent=mon.time_s >= mon.inconsistent_until_s,
+            pose_verified=mon.suspect_from_m is None,
             starting="starting" in sample.device_health.values(),
         )
 

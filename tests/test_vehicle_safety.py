@@ -465,6 +465,31 @@ def test_a_car_whose_pose_is_suspect_stays_stopped_until_it_has_relocalised(foun
         assert set(states) == {"pose_suspect"} and len(states) == 80 and speeds[-1] == 0.0
 
 
+@pytest.mark.parametrize("obstacle_m, verified", [(None, True), (0.15, False)])
+def test_a_suspect_pose_in_a_loop_where_many_places_fit_is_kept_if_its_own_place_fits(obstacle_m, verified):
+    """A car whose motor died in a loop, its belief right (the CI fault fleet): along the arc every place gives
+    the same ranges, so no one place can be chosen; the belief's own place fits, so it is kept and the car may
+    drive again (else it stood for the rest of the run). A front reading of 0.15 m (an obstacle) fits no place
+    within reach: the pose stays suspect. What the ranges cannot tell, they cannot
+    tell: a belief off along the arc would be kept too."""
+    b = brain()
+    belief = np.array([4.22, -0.026, -0.215, 0.0, 0.0])
+    b.estimator.reset(belief, np.diag([1e-4] * 5))
+    mounts = ["front", "left", "right"]
+    ranges = dict(zip(mounts, (float(r) for r in b.estimator.expected_ranges(belief[None], mounts)[0]), strict=True))
+    assert ranges["front"] < 4.0
+    if obstacle_m is not None:
+        ranges["front"] = obstacle_m
+    b.monitor.odometer_m, b.monitor.suspect_from_m = 4.0, 0.0  # the last 4 m are unverified
+    sample = Sample(imu_accel_xy=[0.0, 0.0], imu_gyro_z=0.0, ranges_new=dict(ranges), ranges_fresh=dict(ranges),
+                    imu_age_s=0.01, ranges_age_s=0.05, device_health=dict(ALL_OK))
+    stand(b, sample, 3.0)
+    assert b.monitor.relocalisations == 0 and b.monitor.relocalise_attempts >= 1
+    assert (b.monitor.suspect_from_m is None) == verified and b.monitor.verified_in_place == int(verified)
+    assert abs(b.estimator.mean[0] - 4.22) < 0.02  # not moved either way
+    assert b.guard_inputs(sample).pose_verified == verified
+
+
 @pytest.mark.parametrize("front", [0.3, 2.6])
 def test_relocalisation_never_explains_away_an_obstacle_nor_accepts_what_no_pose_gives(front):
     """Suspect, with a front range nearer than the walls at the belief (0.3 m: an obstacle; only positions

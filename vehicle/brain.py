@@ -147,6 +147,9 @@ class SafetyMonitor:
     """Mount -> (its last reading, how many readings in a row repeated it while the car was told to move)."""
     relocalise_attempts: int = 0
     relocalisations: int = 0
+    verified_in_place: int = 0
+    """Suspect poses the ranges explained where the belief was, among other places (a loop, where every place
+    along the arc gives the same ranges): kept, not moved."""
 
     def front_implausible(self) -> bool:
         n = len(self.through_wall)
@@ -159,7 +162,7 @@ class SafetyMonitor:
                 "inconsistent_events": self.inconsistent_events,
                 "inconsistent_reasons": dict(self.inconsistent_reasons),
                 "pose_suspect": self.suspect_from_m is not None,
-                "relocalisations": self.relocalisations}
+                "relocalisations": self.relocalisations, "verified_in_place": self.verified_in_place}
 
 
 @dataclass(frozen=True)
@@ -234,7 +237,7 @@ class CarBrain:
                   if sample.device_health.get(f"ultrasonic.{m}", "ok") not in UNUSABLE and not self.stuck(m)
                   and not (m == "front" and mon.front_implausible())}
         if ranges:
-            est.update_ranges(ranges, self._ahead_for_estimator(dt))
+            est.update_ranges(ranges, self._ahead_for_estimator(dt), math.sqrt(max(self.ahead.var_s_m2, 0.0)))
         if self._zero_speed(sample):
             est.update_zero_speed()
             if mon.suspect_from_m is not None:
@@ -283,9 +286,12 @@ class CarBrain:
         on the next (a car standing in its lane nearly is). One fits when
         every usable beam of RELOCALISE_MOUNTS (health, a new reading below the sensor's maximum, the front among
         them) lies within 3 sigma of what the map gives there (sigma: the range noise and
-        safety.relocalise_std_m together). The fitting offsets must lie in one place (within 4 x 3 sigma of
-        each other); the best is taken with std safety.relocalise_std_m and the front beam's history of
-        seeing through walls (judged at the old pose) is forgotten. True if the belief was re-localised."""
+        safety.relocalise_std_m together). If the fitting offsets lie in one place (within 4 x 3 sigma of
+        each other), the best is taken with std safety.relocalise_std_m and the front beam's history of
+        seeing through walls (judged at the old pose) is forgotten. If they lie in several (a loop: every place
+        along the arc gives the same ranges) and the belief's own place is one of them, the belief is kept and
+        no longer suspect (`verified_in_place`); if it is not, nothing changes (the car stays in
+        pose_suspect). True if the pose is no longer suspect."""
         mon, lim, est = self.monitor, self.cfg.safety, self.estimator
         if mon.time_s - mon.relocalise_tried_s < RELOCALISE_PERIOD_S:
             return False
@@ -303,8 +309,15 @@ class CarBrain:
         residual = est.ranges_along(offsets, names, heading) - np.array([ranges[m] for m in names])
         tolerance = 3.0 * math.hypot(est.noise.range_std_m, lim.relocalise_std_m)
         fits = np.all(np.abs(residual) < tolerance, axis=1)
-        if not fits.any() or np.ptp(offsets[fits]) > 4.0 * tolerance:
+        if not fits.any():
             return False
+        if np.ptp(offsets[fits]) > 4.0 * tolerance:  # more than one place: the belief's own is good enough or none
+            if not fits[0]:
+                return False
+            mon.suspect_from_m = None  # the map explains the beams where the car believes it is: verified in place
+            mon.through_wall.clear()
+            mon.verified_in_place += 1
+            return True
         cost = np.where(fits, np.sum(residual * residual, axis=1), np.inf)
         est.relocalise_along(float(offsets[int(np.argmin(cost))]), lim.relocalise_std_m, heading)
         mon.suspect_from_m = None

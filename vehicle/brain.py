@@ -289,9 +289,9 @@ class CarBrain:
         safety.relocalise_std_m together). If the fitting offsets lie in one place (within 4 x 3 sigma of
         each other), the best is taken with std safety.relocalise_std_m and the front beam's history of
         seeing through walls (judged at the old pose) is forgotten. If they lie in several (a loop: every place
-        along the arc gives the same ranges) and the belief's own place is one of them, the belief is kept and
-        no longer suspect (`verified_in_place`); if it is not, nothing changes (the car stays in
-        pose_suspect). True if the pose is no longer suspect."""
+        along the arc gives the same ranges) and the belief's own pose (at its own heading) is one of them, the
+        belief is kept and no longer suspect (`verified_in_place`); if it is not, nothing changes (the car stays
+        in pose_suspect). True if the pose is no longer suspect."""
         mon, lim, est = self.monitor, self.cfg.safety, self.estimator
         if mon.time_s - mon.relocalise_tried_s < RELOCALISE_PERIOD_S:
             return False
@@ -312,7 +312,7 @@ class CarBrain:
         if not fits.any():
             return False
         if np.ptp(offsets[fits]) > 4.0 * tolerance:  # more than one place: the belief's own is good enough or none
-            if not fits[0]:
+            if heading is not None or not fits[0]:  # its own place at its own heading, not the lane-aligned try
                 return False
             mon.suspect_from_m = None  # the map explains the beams where the car believes it is: verified in place
             mon.through_wall.clear()

@@ -134,27 +134,6 @@ def test_nis_gate_rejects_an_outlier_beam_and_keeps_the_others(rng):
     assert res.nis < CHI2_999[3]
 
 
-@pytest.mark.parametrize("ahead_beyond_wall_m, ahead_std_m, front_left_out", [
-    (0.15, 0.10, True),  # believed just past the wall, but within 3 std of the gap: the beam may see that car
-    (1.50, 0.05, False),  # well past the wall: the beam sees the wall, a measurement of the own pose
-])
-def test_the_front_beam_is_left_out_while_the_car_ahead_may_be_nearer_than_the_wall(rng, ahead_beyond_wall_m,
-                                                                                     ahead_std_m, front_left_out):
-    """A car ahead whose belief ran 0.16 m past where it stood made the car behind take the beam on it for a
-    wall and jump 0.35 m forward (a fleet run); the gap's uncertainty, not only its mean, decides."""
-    est = converged_estimator(rng)
-    wall = float(est.expected_ranges(est.mean[None], ["front"])[0, 0])
-    assert wall < 3.0  # the beam sees a wall here
-    ahead_s = float(est.mean[0]) + P.length_m + wall + ahead_beyond_wall_m
-    before, on_car = est.mean.copy(), est.counters.front_on_car
-    res = est.update_ranges({"front": wall - 0.2}, ahead_s, ahead_std_m)  # the car ahead, 0.2 m before the wall
-    if front_left_out:
-        assert res.used == 0 and est.counters.front_on_car == on_car + 1
-        np.testing.assert_array_equal(est.mean, before)
-    else:  # taken for the wall (the gate then decides: 0.2 m off is an outlier)
-        assert est.counters.front_on_car == on_car and res.used + res.rejected + res.ambiguous == 1
-
-
 def test_nis_gate_rejects_an_imu_outlier(rng):
     est = converged_estimator(rng)
     u = np.array([0.7, 0.0])

@@ -237,7 +237,7 @@ class CarBrain:
                   if sample.device_health.get(f"ultrasonic.{m}", "ok") not in UNUSABLE and not self.stuck(m)
                   and not (m == "front" and mon.front_implausible())}
         if ranges:
-            est.update_ranges(ranges, self._ahead_for_estimator(dt), math.sqrt(max(self.ahead.var_s_m2, 0.0)))
+            est.update_ranges(ranges, self._ahead_for_estimator(dt))
         if self._zero_speed(sample):
             est.update_zero_speed()
             if mon.suspect_from_m is not None:

@@ -19,7 +19,6 @@ front sensor sees (`hx_gap`: the own pose is never taken from a peer's belief). 
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,8 +36,6 @@ CHI2_999 = (10.828, 13.816, 16.266, 18.467, 20.515, 22.458, 24.322, 26.124)
 EIGEN_FLOOR = 1e-9
 AMBIGUOUS_RANGE_STD_M = 0.15
 """A beam whose predicted range spreads more than this over the sigma points is not used (see `_update`)."""
-AHEAD_SIGMAS = 3.0
-"""The front beam is left out while the car ahead's gap, less this many std of it, is below the wall range."""
 ZERO_SPEED_STD = 0.01
 """1-sigma of the zero-speed pseudo-measurement (m/s for the speed, rad/s for the yaw rate)."""
 WALLS_REUSE_M = 0.15
@@ -341,16 +338,12 @@ class BeliefEstimator:
             return np.full((len(z), len(mounts)), sensors.ULTRASONIC_MAX_M)
         return estimation.hx_ranges(z, self.arrays, walls, mounts, self.rays_per_beam)
 
-    def update_ranges(self, ranges_m: dict[str, float], ahead_s_m: float | None = None,
-                      ahead_std_m: float = 0.0) -> GateResult:
+    def update_ranges(self, ranges_m: dict[str, float], ahead_s_m: float | None = None) -> GateResult:
         """Ultrasonic ranges by mount name, each gated on its own. The front beam is left out when the car ahead
-        (at along-track position ahead_s_m from the fused beliefs, std ahead_std_m; None: none) may be nearer
-        than the wall it would otherwise see (its gap less AHEAD_SIGMAS std of the gap, its own and the car's,
-        below the wall range): it may measure that car, and the own pose comes from the own
+        (at along-track position ahead_s_m from the fused beliefs; None: none) is nearer than the wall it would
+        otherwise see: it measures that car, and the own pose comes from the own
         sensors (a gap update tied each car's position to the belief of the car ahead; in a queue the errors ran
-        down the line, the last car's along-track belief 1.1 m off at NEES 170). Taking only the gap's mean, a
-        car whose belief put the car ahead 0.16 m past where it stood took the beam on that car for a wall and
-        jumped 0.35 m forward, past that car's re-localised belief, and then crept into it."""
+        down the line, the last car's along-track belief 1.1 m off at NEES 170)."""
         names = [n for n in ranges_m if n in self.mounts]
         if not names:
             return GateResult(0, 0, float("nan"))
@@ -362,8 +355,7 @@ class BeliefEstimator:
             i = names.index("front")
             lap = self.arrays.total_length if self.arrays.closed else None
             gap = estimation.hx_gap(sigmas[:1], ahead_s_m, self.params.length_m, lap)
-            gap_std = math.sqrt(max(float(self.ukf.P[0, 0]), 0.0) + ahead_std_m * ahead_std_m)
-            if gap[0] - AHEAD_SIGMAS * gap_std < sigmas_h[0, i]:  # the beam may see the car ahead: no news of the pose
+            if gap[0] < sigmas_h[0, i]:  # the beam sees the car ahead, not a wall: no news of the own pose
                 names.pop(i)
                 sigmas_h = np.delete(sigmas_h, i, axis=1)
                 R = np.delete(R, i)

@@ -151,6 +151,12 @@ class SafetyMonitor:
     """Suspect poses the ranges explained where the belief was, among other places (a loop, where every place
     along the arc gives the same ranges): kept, not moved."""
 
+    def vouch_for_pose(self) -> None:
+        """The ranges placed the car again: its pose is no longer suspect, and the front beam's history of
+        seeing through walls (judged at the suspect pose) is forgotten."""
+        self.suspect_from_m = None
+        self.through_wall.clear()
+
     def front_implausible(self) -> bool:
         n = len(self.through_wall)
         return n >= THROUGH_WALL_WINDOW // 2 and 3 * sum(self.through_wall) > 2 * n
@@ -314,14 +320,12 @@ class CarBrain:
         if np.ptp(offsets[fits]) > 4.0 * tolerance:  # more than one place: the belief's own is good enough or none
             if heading is not None or not fits[0]:  # its own place at its own heading, not the lane-aligned try
                 return False
-            mon.suspect_from_m = None  # the map explains the beams where the car believes it is: verified in place
-            mon.through_wall.clear()
+            mon.vouch_for_pose()  # the map explains the beams where the car believes it is: verified in place
             mon.verified_in_place += 1
             return True
         cost = np.where(fits, np.sum(residual * residual, axis=1), np.inf)
         est.relocalise_along(float(offsets[int(np.argmin(cost))]), lim.relocalise_std_m, heading)
-        mon.suspect_from_m = None
-        mon.through_wall.clear()
+        mon.vouch_for_pose()
         mon.relocalisations += 1
         return True
 

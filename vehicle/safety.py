@@ -7,7 +7,7 @@ In order (the first that applies names the guard state):
    order: a device has not yet shown its rate for a whole window after start-up (`starting`); the last
    motor write failed or was late (`actuator_fault`); the estimator is invalid
    (`max_position_std_m`) or inconsistent with the IMU (`estimator_inconsistent`: IMU updates rejected
-   tick after tick), and after that until the car has re-localised along the track from its ranges
+   tick after tick), and after that until its ranges place it again, re-localised or verified in place
    (`pose_suspect`: the belief may have run on while the car stood; driving on it took a car 0.9 m off
    its place for 13 s, and one into a wall); the IMU is stale or unhealthy (`imu_stale`, `imu_fault`: wrong
    rate, frozen, garbage); no healthy side or angled beam to keep the lane with (`ranges_stale`,
@@ -74,7 +74,8 @@ class GuardInputs:
     estimator_consistent: bool = True
     """The IMU agrees with the belief (not rejected tick after tick)."""
     pose_verified: bool = True
-    """The belief's along-track position is not suspect: no inconsistency since the last re-localisation."""
+    """The belief's along-track position is not suspect: no inconsistency since the ranges last placed the car
+    (re-localised, or verified in place)."""
     starting: bool = False
     """A device has not yet shown a whole window at its rate since start-up."""
 

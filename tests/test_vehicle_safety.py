@@ -168,6 +168,88 @@ def test_a_near_front_range_brakes_the_car_even_when_the_believed_car_ahead_is_f
         assert cmd.state == state and cmd.speed_mps == 0.0
 
 
+def _cast(b: CarBrain, z: np.ndarray, others: list[np.ndarray]) -> dict[str, float]:
+    """What each beam of a car at track pose z reads: the walls and the footprints of cars at track poses `others`
+    (the emulator's ray cast, noise-free)."""
+    from marlcc.shared import sensors
+    from marlcc.shared.track import to_world
+    from marlcc.vehicle.hil_sim import world
+
+    def world_pose(q):
+        x, y, heading = to_world(b.track.arrays, q[0], q[1])
+        return [float(x), float(y), float(heading) + q[2], float(q[3]), 0.0]
+
+    segments = b.track.walls
+    if others:
+        segments = np.vstack([segments, world.footprints(np.array([world_pose(q) for q in others]), TOY_CAR)
+                              .reshape(-1, 4)])
+    mounts = tuple(b.estimator.mounts[m] for m in MOUNTS)
+    x, y, psi, _, _ = world_pose(z)
+    ox, oy, ang = sensors.beam_origins(np.array([x]), np.array([y]), np.array([psi]), mounts)
+    cast = sensors.cast_ranges(ox[0], oy[0], ang[0], world.wall_segments(segments), b.estimator.rays_per_beam)
+    return dict(zip(MOUNTS, (float(r) for r in cast), strict=True))
+
+
+def test_a_car_standing_round_a_bend_brakes_the_car_on_its_angled_beam():
+    """The fault matrix's motor:intermittent: car 2 stood at the exit of a loop with its belief 1 m ahead of it;
+    car 1, its own belief right, came round the loop at 0.99 m/s. Its front beam read the outer wall, its
+    front_left beam read car 2 from 1.1 m, but the hit point lay 0.5-0.8 m to the side of the car's straight axis,
+    and the range brake fired only at 8 cm (a contact at 0.77 m/s). The map puts that point in the own lane."""
+    b = brain()
+    z = np.array([2.3, 0.0, -0.1, 0.99, 0.8])
+    b.estimator.reset(z, np.diag([1e-4, 1e-4, 1e-4, 1e-4, 1e-4]))
+    standing = np.array([3.48, 0.03, -0.014, 0.0, 0.0])
+    clear, blocked = _cast(b, z, []), _cast(b, z, [standing])
+    assert blocked["front"] == clear["front"] and blocked["front_left"] < clear["front_left"] - 0.5
+    believed_ahead = FusedNeighbour(2, standing + np.array([1.0, 0, 0, 0, 0]), np.eye(5) * 1e-3, 0.05, 0.0, 0.0)
+    from marlcc.shared.belief import Belief
+
+    peers = [Belief(car_id=2, seq=1, stamp_s=100.0, mean=believed_ahead.mean, cov=believed_ahead.cov)]
+    for ranges, state in ((clear, "ok"), (blocked, "range_ttc")):
+        sample = Sample(imu_accel_xy=[0.0, 0.0], imu_gyro_z=0.8, ranges_new=dict(ranges), ranges_fresh=dict(ranges),
+                        imu_age_s=0.01, ranges_age_s=0.05, device_health=dict(ALL_OK))
+        b.guard_state.last_speed_mps = 0.99
+        b.fuse(peers, 100.0, sample)
+        cmd = b.guard(b.linearize(None, np.array([0.3, 0.0]), "cacc"), sample, 0.05)
+        assert cmd.state == state, (state, b.monitor.range_obstacle_m)
+    mount = b.estimator.mounts["front_left"]
+    assert b.monitor.range_obstacle_m == pytest.approx(
+        mount.x_m - TOY_CAR.length_m / 2 + blocked["front_left"] * math.cos(mount.yaw_rad))
+
+
+def test_an_angled_reading_off_the_own_lane_ahead_is_not_in_the_lane():
+    b = brain()
+    b.estimator.reset(np.array([2.3, 0.0, -0.1, 0.99, 0.8]), np.diag([1e-4, 1e-4, 1e-4, 1e-4, 1e-4]))
+    front_left = b.estimator.mounts["front_left"]
+    assert b._in_lane_ahead(front_left, 0.7)
+    straight = brain()
+    straight.estimator.reset(np.array([0.2, 0.0, 0.0, 0.8, 0.0]), np.diag([1e-4, 1e-4, 1e-4, 1e-4, 1e-4]))
+    mounts = straight.estimator.mounts
+    assert straight._in_lane_ahead(mounts["front_right"], 0.2)
+    assert not straight._in_lane_ahead(mounts["front_right"], 0.45)  # past the right edge of the lane
+    assert straight._in_lane_ahead(mounts["front"], 1.5)
+    assert not straight._in_lane_ahead(mounts["front"], 2.2)  # past LANE_LOOKAHEAD_M
+
+
+def test_a_car_stopped_askew_with_a_front_corner_at_the_wall_does_not_drive_off_into_it():
+    """The fault matrix's motor:intermittent (on the lane-ahead rule's first run): car 2 had stopped 0.38 rad askew,
+    its front_right beam 4 cm from the wall the map expected there, its front beam at 15 cm; the guard let it drive
+    off, and it touched the wall at 0.24 m/s. The runtime never reverses, so the car stays stopped."""
+    b = brain()
+    for z, state in (([1.75, -0.12, -0.377, 0.0, 0.0], "range_min_gap"), ([1.75, 0.0, 0.0, 0.0, 0.0], "ok")):
+        z = np.array(z)
+        b.estimator.reset(z, np.diag([1e-4, 1e-4, 1e-4, 1e-4, 1e-4]))
+        ranges = _cast(b, z, [])
+        assert ranges["front"] > LIM.min_gap_m
+        sample = Sample(imu_accel_xy=[0.0, 0.0], imu_gyro_z=0.0, ranges_new=dict(ranges), ranges_fresh=dict(ranges),
+                        imu_age_s=0.01, ranges_age_s=0.05, device_health=dict(ALL_OK))
+        b.guard_state.last_speed_mps = 0.0
+        b.fuse([], 100.0, sample)
+        cmd = b.guard(b.linearize(None, np.array([1.0, 0.0]), "cacc"), sample, 0.05)
+        assert cmd.state == state, (ranges, b.monitor.range_obstacle_m)
+        assert (cmd.speed_mps == 0.0) == (state != "ok")
+
+
 def test_the_front_beam_is_implausible_when_it_sees_through_the_walls():
     b = brain()
     b.estimator.reset(np.array([4.0, 0.0, 0.0, 0.5, 0.4]), np.diag([1e-4, 1e-4, 1e-4, 1e-4, 1e-4]))  # in a loop

@@ -41,6 +41,7 @@ import numpy as np
 from marlcc.shared import belief as belief_codec
 from marlcc.shared import estimation, sensors
 from marlcc.shared.model import curvature_from_steering
+from marlcc.shared.track import to_world
 from marlcc.vehicle import control, features
 from marlcc.vehicle.config import CarConfig
 from marlcc.vehicle.estimator import BeliefEstimator
@@ -92,6 +93,10 @@ FORWARD_MOUNTS = ("front", "front_left", "front_right")
 """The beams the range brake watches."""
 FORWARD_CORRIDOR_M = 0.08
 """An angled beam's obstacle counts when it lies within the car's half width plus this of the car's axis."""
+LANE_EDGE_MARGIN_M = 0.08
+"""An angled beam's obstacle also counts when the map puts it this far inside the own lane's edges, ahead."""
+LANE_LOOKAHEAD_M = 2.0
+"""How far along the own lane ahead such an obstacle counts."""
 UNUSABLE = ("high_rate", "byte_rate", "errors", "stuck", "implausible")
 """Beam health states whose readings the estimator does not take (a low rate still gives good readings)."""
 YAW_RESIDUAL_TICKS = 20
@@ -446,8 +451,9 @@ class CarBrain:
         The front beam: a range nearer than the nearest predicted wall (less a margin) is an obstacle at that
         gap, closing at the range's rate (at the own speed when the target just appeared). The angled beams
         (front_left, front_right) guard the front corners: a reading nearer than their walls whose point lies
-        within the car's width (plus FORWARD_CORRIDOR_M) is an obstacle at its forward distance, closing at
-        the own speed (taken as standing)."""
+        within the car's width (plus FORWARD_CORRIDOR_M), or that the map puts in the own lane ahead at the
+        believed pose (`_in_lane_ahead`: round a bend the lane runs into an angled beam's line), is an
+        obstacle at its forward distance, closing at the own speed (taken as standing)."""
         mon, lim, est = self.monitor, self.cfg.safety, self.estimator
         mounts = tuple(m for m in FORWARD_MOUNTS if m in sample.ranges_fresh and m in est.mounts)
         mon.range_obstacle_m, mon.range_closing_mps = None, 0.0
@@ -465,7 +471,8 @@ class CarBrain:
                 mount = est.mounts[m]
                 ahead = mount.x_m - self.params.length_m / 2 + r * math.cos(mount.yaw_rad)
                 side = mount.y_m + r * math.sin(mount.yaw_rad)
-                if m != "front" and abs(side) > self.params.width_m / 2 + FORWARD_CORRIDOR_M:
+                if (m != "front" and abs(side) > self.params.width_m / 2 + FORWARD_CORRIDOR_M
+                        and not self._in_lane_ahead(mount, r)):
                     continue
                 closing = (sample.front_closing_mps if sample.front_rate_ok else own) if m == "front" else own
                 if mon.range_obstacle_m is None or ahead < mon.range_obstacle_m:
@@ -475,6 +482,23 @@ class CarBrain:
             mon.front_bad_since_s = None
         elif mon.front_bad_since_s is None:
             mon.front_bad_since_s = mon.time_s
+
+    def _in_lane_ahead(self, mount: sensors.Mount, range_m: float) -> bool:
+        """Some ray of a beam reading `range_m` ends inside the own lane (LANE_EDGE_MARGIN_M inside its edges)
+        within LANE_LOOKAHEAD_M ahead, on the map at the believed pose. This only adds obstacles to the
+        belief-free corridor test, never removes one: a belief that is off makes the brake more cautious."""
+        est, track = self.estimator, self.track
+        s, d, e_psi = (float(v) for v in est.mean[:3])
+        x, y, heading = to_world(track.arrays, s, d)
+        psi = float(heading) + e_psi
+        ox, oy, ang = sensors.beam_origins(np.array([float(x)]), np.array([float(y)]), np.array([psi]), (mount,))
+        rays = ang[0, 0] + np.array(sensors.ray_offsets(est.rays_per_beam))
+        ps, pd, _ = track.to_track(ox[0, 0] + range_m * np.cos(rays), oy[0, 0] + range_m * np.sin(rays), psi + 0 * rays)
+        ahead = ps - s
+        if self.lap_m is not None:
+            ahead = np.mod(ahead, self.lap_m)
+        inside = (np.abs(pd) < track.half_width_m - LANE_EDGE_MARGIN_M) & (ahead > 0.0) & (ahead < LANE_LOOKAHEAD_M)
+        return bool(np.any(inside))
 
     # ------------------------------------------------------------------ decide
     def observation(self, neighbours: list[FusedNeighbour], sample: Sample) -> np.ndarray:
@@ -516,6 +540,9 @@ class CarBrain:
             ahead_closing_mps=self.ahead.closing_speed_mps,
             range_obstacle_m=mon.range_obstacle_m, range_closing_mps=mon.range_closing_mps,
             front_range_m=sample.ranges_fresh.get("front"),
+            corner_range_m=min((r for m, r in sample.ranges_fresh.items() if m in FORWARD_MOUNTS and m != "front"
+                                and sample.device_health.get(f"ultrasonic.{m}", "ok") not in UNUSABLE
+                                and not self.stuck(m)), default=None),
             front_ok=mon.front_bad_since_s is None,
             front_bad_s=0.0 if mon.front_bad_since_s is None else mon.time_s - mon.front_bad_since_s,
             imu_ok=sample.healthy("imu"),

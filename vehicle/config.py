@@ -185,6 +185,10 @@ class SafetySection:
     """Time to collision with the car ahead below this -> brake to stop."""
     min_gap_m: float = 0.12
     """Gap to anything ahead (range or belief) below this -> brake to stop."""
+    corner_min_range_m: float = 0.08
+    """An angled front beam (front_left, front_right) reading below this brakes, whatever wall the map expects there:
+    a front corner about to touch (a car that stopped askew against a wall does not drive off into it; it cannot
+    reverse). Centred in the testbed's lane these beams read 0.2-0.4 m."""
     max_speed_mps: float = 2.0
     """Speed set-point cap (also capped by the vehicle model's limit)."""
     speed_rate_mps2: float = 3.0

@@ -61,6 +61,9 @@ class GuardInputs:
     """Rate at which that range shrinks."""
     front_range_m: float | None = None
     """The raw front range (None: no fresh reading); below min_gap_m it brakes whatever the map says."""
+    corner_range_m: float | None = None
+    """The nearest raw angled front range (front_left, front_right; None: none fresh); below corner_min_range_m it
+    brakes whatever the map says."""
     front_ok: bool = True
     """The front beam is healthy (rate, plausibility)."""
     front_bad_s: float = 0.0
@@ -119,6 +122,8 @@ class SafetyGuard:
         """Which collision brake applies, the belief-free range brake first (None: none)."""
         lim = self.limits
         if g.front_range_m is not None and g.front_range_m < lim.min_gap_m:
+            return "range_min_gap"
+        if g.corner_range_m is not None and g.corner_range_m < lim.corner_min_range_m:
             return "range_min_gap"
         if g.range_obstacle_m is not None:
             if g.range_obstacle_m < lim.min_gap_m:

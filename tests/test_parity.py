@@ -211,3 +211,16 @@ def test_the_shipped_model_loads_on_the_car_with_the_default_config():
     assert params.CONTROL_PARAMS_KEY in policy.metadata
     training = json.loads(policy.metadata[policy_meta.TRAINING])
     assert training["pretraining"] == "none" and training["init_from"] == "none"  # learned from scratch
+
+
+def test_the_shipped_ring_model_was_learned_from_scratch_on_the_ring_as_it_is_defined_now():
+    import onnxruntime as ort
+
+    model = Path(__file__).resolve().parents[1] / "models" / "ring.onnx"
+    meta = ort.InferenceSession(str(model)).get_modelmeta().custom_metadata_map
+    policy_meta.check_metadata(meta)  # the observation layout of this tree
+    assert meta[policy_meta.SCENARIO] == "ring"
+    ring = registry.make("ring")
+    assert ControlParams.from_json(meta[params.CONTROL_PARAMS_KEY]) == ring.control_params()
+    training = json.loads(meta[policy_meta.TRAINING])
+    assert training["pretraining"] == "none" and training["init_from"] == "none"

@@ -245,8 +245,7 @@ class CarBrain:
             mon.speed_window.clear()  # the integral needs every tick's acceleration
         self._observe_repeats(sample)
         ranges = {m: r for m, r in sample.ranges_new.items()
-                  if sample.device_health.get(f"ultrasonic.{m}", "ok") not in UNUSABLE and not self.stuck(m)
-                  and not (m == "front" and mon.front_implausible())}
+                  if self.usable(sample, m) and not (m == "front" and mon.front_implausible())}
         if ranges:
             est.update_ranges(ranges, self._ahead_for_estimator(dt))
         if self._zero_speed(sample):
@@ -269,6 +268,10 @@ class CarBrain:
                 self.monitor.repeats[m] = (r, 0, now, now)
             elif moving:
                 self.monitor.repeats[m] = (r, n + 1, first, now)
+
+    def usable(self, sample: Sample, mount: str) -> bool:
+        """The beam's readings are taken: its device health is not UNUSABLE and it is not stuck."""
+        return sample.device_health.get(f"ultrasonic.{mount}", "ok") not in UNUSABLE and not self.stuck(mount)
 
     def stuck(self, mount: str) -> bool:
         """A beam other than the front one repeated itself while the car moved: front_stuck_samples times, or
@@ -493,7 +496,8 @@ class CarBrain:
         psi = float(heading) + e_psi
         ox, oy, ang = sensors.beam_origins(np.array([float(x)]), np.array([float(y)]), np.array([psi]), (mount,))
         rays = ang[0, 0] + np.array(sensors.ray_offsets(est.rays_per_beam))
-        ps, pd, _ = track.to_track(ox[0, 0] + range_m * np.cos(rays), oy[0, 0] + range_m * np.sin(rays), psi + 0 * rays)
+        ps, pd, _ = track.to_track(ox[0, 0] + range_m * np.cos(rays), oy[0, 0] + range_m * np.sin(rays),
+                                    np.full_like(rays, psi))
         ahead = ps - s
         if self.lap_m is not None:
             ahead = np.mod(ahead, self.lap_m)
@@ -540,9 +544,8 @@ class CarBrain:
             ahead_closing_mps=self.ahead.closing_speed_mps,
             range_obstacle_m=mon.range_obstacle_m, range_closing_mps=mon.range_closing_mps,
             front_range_m=sample.ranges_fresh.get("front"),
-            corner_range_m=min((r for m, r in sample.ranges_fresh.items() if m in FORWARD_MOUNTS and m != "front"
-                                and sample.device_health.get(f"ultrasonic.{m}", "ok") not in UNUSABLE
-                                and not self.stuck(m)), default=None),
+            corner_range_m=min((r for m, r in sample.ranges_fresh.items()
+                                if m in FORWARD_MOUNTS and m != "front" and self.usable(sample, m)), default=None),
             front_ok=mon.front_bad_since_s is None,
             front_bad_s=0.0 if mon.front_bad_since_s is None else mon.time_s - mon.front_bad_since_s,
             imu_ok=sample.healthy("imu"),

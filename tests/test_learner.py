@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from marlcc.trainer import evaluate
+from marlcc.trainer import evaluate, shapley
 from marlcc.trainer.algos import ppo
 from marlcc.trainer.env_api import Observation, StepResult
 
@@ -245,6 +245,31 @@ def test_marlcc_shapley_credit_scores_learners_only():
     phi = learner.shapley_credit(rollout)
     assert (phi[..., 2] == 0).all() and phi[..., :2].abs().mean() > 0
     assert "q_loss" in stats and math.isfinite(stats["credit_explained_variance"])
+
+
+def test_additive_critic_closed_form_equals_every_coalition_method():
+    """With the additive action critic the learner skips the coalitions (mc, factorised): its closed-form
+    credit must equal what the exact 2^N game and Monte Carlo permutations give on the same critic."""
+    env = LinePlatoon(num_envs=8, num_agents=5, seed=3)
+    env.learning_mask[:, 4] = False
+    learner = ppo.Learner(small_args(num_envs=8, num_steps=10, total_env_steps=8 * 10 * 5, shapley_method="mc",
+                                     shapley_samples=4), env=env)
+    learner.iterate()
+    rollout, _ = learner.collect()
+    with torch.no_grad():  # a critic with non-trivial gains, so that the credits are far from zero
+        for p in learner.agent.action_critic.net.parameters():
+            p.normal_(0.0, 0.3)
+    closed = learner.shapley_credit(rollout)
+    T, E, N, A = rollout.actions.shape
+    for method in ("exact", "mc", "factorised"):
+        plan = shapley.make_plan(method, T * E, N, 6, generator=torch.Generator().manual_seed(0))
+        values = ppo.coalition_advantages(learner.agent.action_critic, rollout.state.reshape(T * E, -1),
+                                          rollout.actions.reshape(T * E, N, A), rollout.means.reshape(T * E, N, A),
+                                          rollout.mask.reshape(T * E, N), plan.coalitions)
+        reference = plan.credit(values).reshape(T, E, N)
+        assert torch.allclose(closed, reference, atol=1e-4 * reference.abs().max().item()), method
+    assert closed[..., :4].abs().mean() > 1e-3 and (closed[..., 4] == 0).all()
+    assert learner.provenance()["credit"] == "shapley-q closed form (additive critic)"
 
 
 class DelayedPayoff:

@@ -163,7 +163,9 @@ class Args:
     (0.8 at 20 Hz: a 0.22 s time constant; the barrier after it still brakes at once). The policy's mean reacts
     to belief noise, and the reward charges the jerk"""
     shapley_method: str = "auto"
-    """auto, exact, mc or factorised (marlcc only)"""
+    """auto, exact, mc or factorised (marlcc only). With the additive action critic, mc and factorised are
+    replaced by the additive game's closed form (each agent's own term: their exact value, one critic evaluation
+    per sample; on the 22-car ring K=16 Monte Carlo took 16-31 s of a 65 s iteration)"""
     shapley_samples: int = 16
     """K, Monte Carlo permutations per sample (marlcc, method mc)"""
     shapley_neighbourhood: int = 4
@@ -484,6 +486,15 @@ class ActionCritic(nn.Module):
         """The advantage in reward units."""
         return self(state, joint, mean) * torch.sqrt(self.scale.var + 1e-8).float()
 
+    def own_terms(self, state: torch.Tensor, joint: torch.Tensor, mean: torch.Tensor) -> torch.Tensor:
+        """[..., N] each agent's term g_i(s) . delta_i of the additive form, in reward units: its exact Shapley
+        value (an additive game's marginal contributions are the members' own terms, in every coalition), from
+        one critic evaluation per state instead of one per coalition."""
+        if self.form != "additive":
+            raise ValueError(f"own_terms needs the additive form, this critic is {self.form!r}")
+        gains = self.net(self.state_norm(state)).unflatten(-1, (self.num_agents, self.action_dim))
+        return (gains * (joint - mean)).sum(-1) * torch.sqrt(self.scale.var + 1e-8).float()
+
 
 class Agent(nn.Module):
     """Shared-parameter actor, centralized critic with its value normalizer (MAPPO's ValueNorm, kept
@@ -672,6 +683,15 @@ class Learner:
         T, E, N, A = rollout.actions.shape
         B = T * E
         method = shapley.resolve_method(a.shapley_method, N)
+        if critic.form == "additive" and method != "exact":
+            # closed form: the additive game's exact credit, which MC and the factorised method only approximate;
+            # the exact method (auto for N <= 8) still plays the 2^N coalitions, the reference it is tested against
+            with torch.no_grad():
+                phi = critic.own_terms(rollout.state.reshape(B, -1),
+                                       joint_actions(rollout.actions, rollout.mask).reshape(B, N, A),
+                                       joint_actions(rollout.means, rollout.mask).reshape(B, N, A)).reshape(T, E, N)
+            self._credit_seconds += time.perf_counter() - t0
+            return torch.where(rollout.mask, phi, torch.zeros_like(phi))
         hoods = rollout.hoods.reshape(B, N, -1) if (method == "factorised" and rollout.hoods is not None) else None
         if method == "factorised" and hoods is None:
             hoods = shapley.index_neighbourhoods(B, N, a.shapley_neighbourhood, self.device)
@@ -1001,8 +1021,11 @@ class Learner:
             credit = "team task + own costs"
         else:
             method = shapley.resolve_method(a.shapley_method, self.env.num_agents)
-            credit = f"shapley-q {method}" + (f" K={a.shapley_samples}" if method == "mc" else "") + \
-                (f" M={a.shapley_neighbourhood}" if method == "factorised" else "")
+            if a.q_form == "additive" and method != "exact":
+                credit = "shapley-q closed form (additive critic)"
+            else:
+                credit = f"shapley-q {method}" + (f" K={a.shapley_samples}" if method == "mc" else "") + \
+                    (f" M={a.shapley_neighbourhood}" if method == "factorised" else "")
         return {"algorithm": a.algorithm, "credit": credit, "seed": a.seed, "frames": self.global_step,
                 "iterations": self.iteration, "scenario": a.scenario, "env_kwargs": dict(a.env_kwargs),
                 "pretraining": a.pretrain_controller if self.pretrained and a.pretrain_controller else "none",

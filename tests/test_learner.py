@@ -34,6 +34,12 @@ class LinePlatoon:
         self.z = torch.zeros(num_envs, num_agents, 4)  # gap error, speed error, offset, lateral speed
         self.t = torch.zeros(num_envs, dtype=torch.long)
 
+    def upstream(self, hops: int) -> torch.Tensor:
+        """[E, N, N] car i and the `hops` cars behind it (car i + 1 follows car i)."""
+        i = torch.arange(self.num_agents)
+        behind = i.view(1, -1) - i.view(-1, 1)
+        return ((behind >= 0) & (behind <= hops)).expand(self.num_envs, -1, -1)
+
     def _fresh(self, n: int) -> torch.Tensor:
         return 0.5 * torch.randn(n, self.num_agents, 4, generator=self.gen)
 
@@ -108,6 +114,28 @@ def test_reward_streams_by_algorithm(algorithm):
         assert r.shape == (4, 3, 2)
         assert torch.allclose(r[..., 1], -private / 3)
         assert torch.allclose(r[..., 0] + r[..., 1].sum(-1, keepdim=True), result.team_reward.unsqueeze(1))
+
+
+def test_upstream_credit_sums_each_cars_group_and_learns_without_the_action_critic():
+    """--upstream-credit k: car i's task stream is the task reward (private costs taken out) of itself and the k
+    cars behind it, in team units; with the whole team as every car's group it is the team's task stream."""
+    env = LinePlatoon(num_envs=4, num_agents=4)
+    learner = ppo.Learner(small_args(num_envs=4, upstream_credit=1), env=env)
+    assert learner.agent.action_critic is None
+    result = env.step(torch.rand(4, 4, 2) * 2 - 1)
+    result.team_reward = result.reward.mean(-1)  # the fleet env's team reward (LinePlatoon's is the sum)
+    mask = torch.tensor([[True, True, False, True]] * 4)
+    task = result.reward / 4 + torch.where(mask, result.info["private_cost"], torch.zeros(4, 4)) / 4
+    r = learner.reward_streams(result, mask, env.upstream(1))
+    assert torch.allclose(r[..., 0], task + torch.cat([task[:, 1:], torch.zeros(4, 1)], 1))  # i and i + 1
+    team = learner.reward_streams(result, mask)
+    everyone = learner.reward_streams(result, mask, torch.ones(4, 4, 4, dtype=torch.bool))
+    assert torch.allclose(everyone, team, atol=1e-6)
+    stats = learner.iterate()
+    assert math.isfinite(stats["policy_loss"]) and "credit_weight" not in stats
+    assert learner.provenance()["credit"].startswith("shapley upstream k=1")
+    with pytest.raises(ValueError, match="upstream_credit"):
+        small_args(algorithm="ippo", upstream_credit=2)
 
 
 def test_marlcc_pays_each_car_the_reward_terms_named_its_own():

@@ -66,3 +66,18 @@ def test_cacc_damps_the_leader_disturbance_along_the_platoon():
     assert peaks[0] > 0.1, peaks  # the dip reaches the platoon
     assert (peaks[1:] / peaks[0]).max() <= 1.0, peaks  # no follower sees more than the first one
     assert peaks[len(peaks) // 2:].mean() < 0.5 * peaks[0], peaks  # and it dies out along the platoon
+
+
+def test_upstream_groups_follow_the_chain_of_cars_behind():
+    """`FleetEnv.upstream(k)`: row i is car i and the k cars behind it on the ring (each following the one before)."""
+    env = FleetEnv("ring", SimConfig(num_envs=2))
+    env.reset(seed=0)
+    leader = env.ctx.leader
+    group = env.upstream(2)
+    for e in range(2):
+        for i in range(env.num_agents):
+            behind1 = int((leader[e] == i).nonzero()[0])
+            behind2 = int((leader[e] == behind1).nonzero()[0])
+            assert set(group[e, i].nonzero().flatten().tolist()) == {i, behind1, behind2}
+    assert torch.equal(env.upstream(0)[0], torch.eye(env.num_agents, dtype=torch.bool))
+    assert env.upstream(env.num_agents).all()  # around the whole ring

@@ -13,6 +13,7 @@ without the learners' private costs, p_i: agent i's own jerk and fuel cost, n: l
 | ---------- | --------------------------------- | -------------------------------------------------------------- |
 | marlcc     | T_task (shared), -p_i / N (own)    | w phi_i + (A_task - w sum_j phi_j) + A_private_i               |
 | marlcc --no-shapley | the same                  | A_task + A_private_i                                           |
+| marlcc --upstream-credit k | T_task of i and the k cars behind it (own), -p_i / N (own) | A_group_i + A_private_i |
 | mappo      | T (shared)                        | A_team                                                         |
 | ippo       | agent i's local reward             | A_local_i                                                      |
 
@@ -26,6 +27,10 @@ noise), and its credits count as far as they predict this rollout's sampled team
 least-squares weight, in [0, 1]); the rest of the sampled team advantage, which the critic does not
 explain, goes to every learner in full, as MAPPO's team advantage does (an uninformative critic leaves
 MAPPO's signal). The private costs depend on the agent's own action alone and are paid to it directly.
+With `--upstream-credit k` the team's game is factorised by locality instead: a car's action reaches the cars
+behind it first, so its marginal contribution to the team's return is (within the discount's horizon) its
+contribution to the return of itself and the k cars behind it, of which the sampled group advantage is an
+unbiased sample (the others' deviations are independent and average out), without the critic's fit.
 
 Both parts are in the units of the team's mean reward, so an agent weighs its own contribution to the
 team's task (phi_i, or its part of the unexplained remainder) against its own cost (p_i / N) as the team
@@ -185,6 +190,12 @@ class Args:
     """reward terms MARL-CC pays each car directly (its own value stream) instead of through the team's task
     stream: terms that are functions of the car's own motion (of trainer.sim.rewards: track, progress, jerk,
     fuel); the rest (spacing, headway, crossing, collision) are the interaction the coalition game shares"""
+    upstream_credit: int = 0
+    """marlcc: 0 plays the team's coalition game through the action-value critic; k > 0 uses locality instead: a
+    car's driving reaches itself and the cars behind it first, so its Shapley value in the team game is its value
+    in the game of itself and the k cars behind it, and its task advantage is that group's sampled task return
+    (in team units: the group's sum / N, humans included; no action critic). On the 22-car ring the critic
+    explained none of the team advantage (credit weight 0-0.18) and each car's signal was 1/22 of it"""
     no_shapley: bool = False
     """ablation: marlcc without Shapley credit: each learner gets the team-task advantage in full, plus its own costs"""
     no_belief: bool = False
@@ -213,6 +224,10 @@ class Args:
             raise ValueError(f"algorithm {self.algorithm!r}: choose one of {ALGORITHMS}")
         if self.no_shapley and self.algorithm != "marlcc":
             raise ValueError(f"--no-shapley is an ablation of marlcc, not of {self.algorithm}")
+        if self.upstream_credit < 0:
+            raise ValueError(f"upstream_credit must be >= 0, got {self.upstream_credit}")
+        if self.upstream_credit and (self.algorithm != "marlcc" or self.no_shapley):
+            raise ValueError("upstream_credit is a credit of marlcc (without --no-shapley)")
         shapley.resolve_method(self.shapley_method, 1)
         if self.pretrain_controller not in (None, "cacc", "idm"):
             raise ValueError(f"pretrain_controller {self.pretrain_controller!r}: choose cacc, idm or None")
@@ -608,8 +623,11 @@ class Learner:
         self.device = torch.device(args.device)
         self.env = env if env is not None else make_env(args)
         e = self.env
+        if args.upstream_credit and not hasattr(e, "upstream"):
+            raise ValueError(f"upstream_credit needs an env that knows who follows whom; {type(e).__name__} has no "
+                             "upstream()")
         action_critic = (ActionCritic(e.state_dim, e.num_agents, e.action_dim, args.q_hidden, args.q_form)
-                         if self.uses_shapley else None)
+                         if self.uses_action_critic else None)
         self.agent = Agent(e.obs_dim, e.state_dim, e.action_dim, args.init_log_std, self.num_heads,
                            args.log_std_bounds, action_critic, make_safety_layer(args, e),
                            args.learn_lateral).to(self.device)
@@ -646,14 +664,21 @@ class Learner:
         return self.args.algorithm == "marlcc" and not self.args.no_shapley
 
     @property
+    def uses_action_critic(self) -> bool:
+        """The team's coalition game is played through the action-value critic (not with `upstream_credit`)."""
+        return self.uses_shapley and not self.args.upstream_credit
+
+    @property
     def num_heads(self) -> int:
         """Value streams: MARL-CC learns the team task and the agent's private cost apart."""
         return 2 if self.args.algorithm == "marlcc" else 1
 
     # -- the learning signal ------------------------------------------------------------------------
-    def reward_streams(self, result: StepResult, mask: torch.Tensor) -> torch.Tensor:
+    def reward_streams(self, result: StepResult, mask: torch.Tensor, group: torch.Tensor | None = None
+                       ) -> torch.Tensor:
         """[E, N, H] the rewards of the value streams (see the table at the top); mask [E, N]: the learners of
-        the step (before the env's resets)."""
+        the step (before the env's resets); group [E, N, N] bool (`upstream_credit`): car i's task stream sums
+        the task rewards of the cars of row i instead of the whole team's."""
         if self.args.algorithm == "ippo":
             return result.reward.unsqueeze(-1)
         if self.args.algorithm == "mappo":
@@ -661,7 +686,10 @@ class Learner:
         n_all = result.reward.shape[-1]
         private = self.own_cost(result)
         private = torch.where(mask, private, torch.zeros_like(private)) / n_all
-        task = (result.team_reward + private.sum(-1)).unsqueeze(-1).expand_as(private)
+        if group is None:
+            task = (result.team_reward + private.sum(-1)).unsqueeze(-1).expand_as(private)
+        else:  # each car's task reward r_j + p_j / N, summed over its group (the team's: over everyone)
+            task = (group.to(private.dtype) @ (result.reward / n_all + private).unsqueeze(-1)).squeeze(-1)
         return torch.stack([task, -private], dim=-1)
 
     def own_cost(self, result: StepResult) -> torch.Tensor:
@@ -736,6 +764,8 @@ class Learner:
         if adv.shape[-1] == 1:
             return adv[..., 0], {}
         mask = rollout.mask
+        if self.args.upstream_credit:  # each car's own group's task advantage: its credit under locality
+            return adv[..., 0] + adv[..., 1], {}
         n = mask.sum(-1).clamp(min=1)
         task = (adv[..., 0] * mask).sum(-1) / n  # [T, E] the team-task advantage (mean of the learners' estimates)
         private = adv[..., 1]
@@ -768,7 +798,7 @@ class Learner:
         keys = ("obs", "state", "actions", "means", "logprobs", "rewards", "dones", "bootstrap", "values", "mask")
         buf: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
         hoods: list[torch.Tensor] = []
-        want_hoods = (self.uses_shapley and shapley.resolve_method(a.shapley_method, e.num_agents) == "factorised"
+        want_hoods = (self.uses_action_critic and shapley.resolve_method(a.shapley_method, e.num_agents) == "factorised"
                       and hasattr(e, "neighbourhoods"))
         self.episode_returns, self.episode_infos = [], {}
         scale = e.action_scale.to(self.device)
@@ -777,6 +807,7 @@ class Learner:
             mask = e.learning_mask.to(self.device).bool().clone()  # a copy: the env resets its mask in place
             if want_hoods:
                 hoods.append(e.neighbourhoods(a.shapley_neighbourhood))
+            group = e.upstream(a.upstream_credit) if a.upstream_credit else None
             dist = self.agent.actor.dist(obs)
             action = dist.mean + dist.stddev * self._exploration_noise() * self.agent.actor.learned
             values = self.agent.value(state, obs)
@@ -789,7 +820,7 @@ class Learner:
             elif truncated is not None and "final_obs" in result.info and bool(truncated.any()):
                 final = self.agent.value(result.info["final_state"], result.info["final_obs"])
                 bootstrap = torch.where(truncated.view(-1, 1, 1), final, bootstrap)
-            rewards = self.reward_streams(result, mask).float()
+            rewards = self.reward_streams(result, mask, group).float()
             for k, v in (("obs", obs), ("state", state), ("actions", action), ("means", dist.mean),
                          ("logprobs", self.agent.actor.log_prob(dist, action)), ("rewards", rewards),
                          ("dones", done.float()), ("bootstrap", bootstrap), ("values", values), ("mask", mask)):
@@ -1019,6 +1050,8 @@ class Learner:
             credit = {"mappo": "team reward", "ippo": "local reward"}[a.algorithm]
         elif a.no_shapley:
             credit = "team task + own costs"
+        elif a.upstream_credit:
+            credit = f"shapley upstream k={a.upstream_credit} (the sampled task return of the car and the cars behind)"
         else:
             method = shapley.resolve_method(a.shapley_method, self.env.num_agents)
             if a.q_form == "additive" and method != "exact":

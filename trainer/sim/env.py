@@ -276,6 +276,24 @@ class FleetEnv:
                 act[..., 1] = act[..., 1] + self.routes.curvature(self.state.mean[..., 0], self.state.route)
         return act
 
+    def upstream(self, hops: int) -> torch.Tensor:
+        """[E, N, N] bool: row i holds car i and every car within `hops` cars behind it in its lane (following it,
+        or following one that does, ...): the cars its driving reaches first. From the true context of the step
+        about to be taken (training only; the car never sees it)."""
+        if hops < 0:
+            raise ValueError(f"hops must be >= 0, got {hops}")
+        ctx = self.ctx
+        n = self.num_agents
+        eye = torch.eye(n, dtype=torch.bool, device=self.device).expand(self.num_envs, n, n)
+        # follows[e, i, j]: j's car ahead is i
+        follows = (ctx.leader.unsqueeze(1) == torch.arange(n, device=self.device).view(1, n, 1)) \
+            & ctx.leader_present.unsqueeze(1) & ~eye
+        reach, frontier = eye.clone(), eye.float()
+        for _ in range(hops):
+            frontier = (frontier @ follows.float()).clamp(max=1.0)
+            reach |= frontier > 0
+        return reach
+
     def step(self, actions: torch.Tensor) -> StepResult:
         st, sc = self.state, self.scenario
         self._check_actions(actions)

@@ -604,3 +604,17 @@ def test_a_policy_that_does_not_learn_the_lateral_channel_never_moves_it():
     assert torch.equal(actor.log_prob(dist, a), actor.log_prob(dist, moved))
     full = ppo.Actor(6, 2)
     assert full.learned.tolist() == [1.0, 1.0]
+
+
+def test_run_labels_tell_the_credit_variants_apart(tmp_path):
+    """`marlcc-train plot` pools seeds by label: MARL-CC's upstream credit and its ablations are their own lines."""
+    import json
+
+    from marlcc.trainer import plots
+
+    labels = []
+    for name, extra in (("a", {}), ("b", {"upstream_credit": 4}), ("c", {"no_shapley": True})):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "args.json").write_text(json.dumps({"scenario": "ring", "algorithm": "marlcc", **extra}))
+        labels.append(plots.run_label(tmp_path / name / "progress.csv"))
+    assert labels == ["ring marlcc", "ring marlcc upstream-4", "ring marlcc no-shapley"]

@@ -42,6 +42,8 @@ def run_label(csv_path: pathlib.Path) -> str:
         a = json.loads(args_path.read_text())
         tags = [t for t, k in (("no-shapley", "no_shapley"), ("no-belief", "no_belief"), ("no-dgc", "no_dgc"))
                 if a.get(k)]
+        if a.get("upstream_credit"):
+            tags.append(f"upstream-{a['upstream_credit']}")
         return " ".join([a["scenario"], a["algorithm"], *tags])
     return re.sub(r"_s\d+$", "", csv_path.parent.name)
 

@@ -480,7 +480,8 @@ def test_cli_train_resume_export_evaluate(tmp_path, capsys):
     assert (run / "checkpoint_best.pt").exists() == (rows[1]["eval_collision_free"] == "2")
     png = tmp_path / "curves.png"
     assert cli.main(["plot", str(run / "progress.csv"), "--metric", "eval_return", "--out", str(png),
-                     "--reference", "testbed:CACC=1.5"]) == 0 and png.stat().st_size > 0
+                     "--reference", "testbed:CACC=1.5", "--reference", "testbed:CACC 0.45 s=2.0",
+                     "--ylim", "-5", "5"]) == 0 and png.stat().st_size > 0
     with pytest.raises(SystemExit, match="SCENARIO:LABEL=VALUE"):
         cli.main(["plot", str(run / "progress.csv"), "--out", str(png), "--reference", "CACC"])
     assert any((run / "tb").iterdir())

@@ -150,6 +150,8 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--title", default=None)
     pl.add_argument("--reference", action="append", default=[], metavar="SCENARIO:LABEL=VALUE",
                     help="a dashed reference line, e.g. --reference testbed:CACC=161.2 (repeatable)")
+    pl.add_argument("--ylim", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
+                    help="the y-axis range (default: matplotlib's, which early collapsing runs can stretch)")
 
     ex = sub.add_parser("export", help=COMMANDS["export"])
     ex.add_argument("--checkpoint", type=pathlib.Path, required=True)
@@ -344,7 +346,8 @@ def cmd_plot(ns: argparse.Namespace) -> int:
             raise SystemExit(f"marlcc-train plot: --reference expects SCENARIO:LABEL=VALUE, got {item!r}") from None
         if not (sep and scenario and label):
             raise SystemExit(f"marlcc-train plot: --reference expects SCENARIO:LABEL=VALUE, got {item!r}")
-    plots.plot_curves(ns.csv, ns.out, metric=ns.metric, title=ns.title, references=references)
+    plots.plot_curves(ns.csv, ns.out, metric=ns.metric, title=ns.title, references=references,
+                      ylim=tuple(ns.ylim) if ns.ylim else None)
     print(f"wrote {ns.out}")
     return 0
 

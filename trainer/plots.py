@@ -64,10 +64,11 @@ def mean_band(curves: Sequence[tuple[np.ndarray, np.ndarray]], points: int = 100
 
 
 def plot_curves(csv_paths: Iterable[pathlib.Path], out: pathlib.Path, metric: str = "episode_return",
-                title: str | None = None, references: Mapping[str, Mapping[str, float]] | None = None
-                ) -> dict[str, int]:
+                title: str | None = None, references: Mapping[str, Mapping[str, float]] | None = None,
+                ylim: tuple[float, float] | None = None) -> dict[str, int]:
     """Write a PNG of `metric` against frames, one line + band per label, and a dashed horizontal line per
-    reference (scenario -> label -> value, e.g. {"testbed": {"CACC": 161.2}}); returns seeds per label."""
+    reference (scenario -> label -> value, e.g. {"testbed": {"CACC": 161.2}}), within `ylim` if given; returns
+    seeds per label."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -89,8 +90,11 @@ def plot_curves(csv_paths: Iterable[pathlib.Path], out: pathlib.Path, metric: st
             grid, mean, half = mean_band(groups[label])
             line = ax.plot(grid, mean, label=f"{label.split(' ', 1)[1]} (n={len(groups[label])})")[0]
             ax.fill_between(grid, mean - half, mean + half, color=line.get_color(), alpha=0.2)
-        for name, value in references.get(scenario, {}).items():
-            ax.axhline(value, linestyle="--", color="black", linewidth=1.0, label=f"{name} ({value:.1f})")
+        for k, (name, value) in enumerate(references.get(scenario, {}).items()):
+            ax.axhline(value, linestyle=("--", ":", "-.")[k % 3], color="black", linewidth=1.0,
+                       label=f"{name} ({value:.1f})")
+        if ylim is not None:  # early, collapsing runs can stretch the axis far beyond where the curves end
+            ax.set_ylim(*ylim)
         ax.set_title(scenario if title is None else f"{title}: {scenario}")
         ax.set_xlabel("environment frames")
         ax.set_ylabel(metric.replace("_", " "))

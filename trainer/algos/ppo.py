@@ -170,7 +170,7 @@ class Args:
     shapley_method: str = "auto"
     """auto, exact, mc or factorised (marlcc only). With the additive action critic, mc and factorised are
     replaced by the additive game's closed form (each agent's own term: their exact value, one critic evaluation
-    per sample; on the 22-car ring K=16 Monte Carlo took 16-31 s of a 65 s iteration)"""
+    per sample; on the 22-car ring K=16 Monte Carlo took 16-31 s of a 27-58 s iteration)"""
     shapley_samples: int = 16
     """K, Monte Carlo permutations per sample (marlcc, method mc)"""
     shapley_neighbourhood: int = 4

@@ -29,8 +29,9 @@ explain, goes to every learner in full, as MAPPO's team advantage does (an uninf
 MAPPO's signal). The private costs depend on the agent's own action alone and are paid to it directly.
 With `--upstream-credit k` the team's game is factorised by locality instead: a car's action reaches the cars
 behind it first, so its marginal contribution to the team's return is (within the discount's horizon) its
-contribution to the return of itself and the k cars behind it, of which the sampled group advantage is an
-unbiased sample (the others' deviations are independent and average out), without the critic's fit.
+contribution to the return of itself and the k cars behind it (an approximation: the truncation of networked
+MARL's credit), and the sampled group advantage estimates it, the others' independent deviations averaging
+out, without the critic's fit.
 
 Both parts are in the units of the team's mean reward, so an agent weighs its own contribution to the
 team's task (phi_i, or its part of the unexplained remainder) against its own cost (p_i / N) as the team
@@ -192,10 +193,11 @@ class Args:
     fuel); the rest (spacing, headway, crossing, collision) are the interaction the coalition game shares"""
     upstream_credit: int = 0
     """marlcc: 0 plays the team's coalition game through the action-value critic; k > 0 uses locality instead: a
-    car's driving reaches itself and the cars behind it first, so its Shapley value in the team game is its value
-    in the game of itself and the k cars behind it, and its task advantage is that group's sampled task return
-    (in team units: the group's sum / N, humans included; no action critic). On the 22-car ring the critic
-    explained none of the team advantage (credit weight 0-0.18) and each car's signal was 1/22 of it"""
+    car's driving reaches itself and the cars behind it first, so its Shapley value in the team game is about its
+    value in the game of itself and the k cars behind it, and its task advantage is that group's sampled task
+    return (in team units: the group's sum / N, humans included; no action critic). On the 22-car ring the critic
+    explained none of the team advantage (credit weight 0-0.18) and each car's signal was 1/22 of it; with k = 4,
+    seed 3 reached 1.11x CACC held-out (README)"""
     no_shapley: bool = False
     """ablation: marlcc without Shapley credit: each learner gets the team-task advantage in full, plus its own costs"""
     no_belief: bool = False

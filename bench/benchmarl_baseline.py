@@ -5,7 +5,8 @@
 
 Runs, each as a subprocess (the commands are printed and kept in the JSON):
 1. `marlcc-train train --algorithm mappo` (ours) and `marlcc-train baseline --library benchmarl --algorithm mappo`
-   with the same envs, steps per batch, epochs, minibatches, gamma, learning rate, seed and frames;
+   with the same envs, steps per batch, epochs, minibatches, gamma, seed and frames, each at its library's
+   learning rate (ours 3e-4, BenchMARL's 5e-5: at 3e-4 its PPO diverges here);
    frames/s = frames / wall time of the command's training (collection and updates, start-up excluded: the
    last row of each progress.csv), and the median of the per-iteration figures (robust on a busy machine);
 2. `marlcc-train evaluate` on BenchMARL's exported policy, on our MAPPO checkpoint and on `--controller cacc`,

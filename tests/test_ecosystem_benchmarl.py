@@ -23,6 +23,22 @@ def test_task_specs_and_options():
         FleetTask.TESTBED.get_task({"reward": "shared"})
 
 
+def test_a_non_finite_loss_stops_the_run_and_names_the_loss():
+    import torch
+    from tensordict import TensorDict
+
+    from marlcc.trainer.ecosystem.benchmarl_runner import Diverged, check_losses
+
+    finite = TensorDict(loss_objective=torch.ones(4), loss_critic=torch.ones(4), kl_approx=torch.ones(4),
+                        batch_size=[4])
+    check_losses(finite, 3)
+    finite["kl_approx"][0] = float("nan")  # not a loss: reported in progress.csv, not fatal by itself
+    check_losses(finite, 3)
+    finite["loss_critic"][2] = float("inf")
+    with pytest.raises(Diverged, match="loss_critic is NaN or inf at iteration 3"):
+        check_losses(finite, 3)
+
+
 @pytest.mark.slow
 def test_benchmarl_mappo_baseline_then_evaluate(tmp_path, capsys):
     """A few thousand frames of BenchMARL's MAPPO through `marlcc-train baseline`, then `marlcc-train evaluate`

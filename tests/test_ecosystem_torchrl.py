@@ -72,3 +72,14 @@ def test_partial_reset_of_a_running_env():
 def test_render():
     frame = FleetTorchEnv("testbed", num_envs=2, seed=0).render(env_index=1)
     assert frame.dtype == torch.uint8 and frame.shape[-1] == 3
+
+
+def test_a_non_finite_action_stops_the_step():
+    """A diverged learner's NaN must not reach the simulator (it would spread through every car's state)."""
+    env = FleetTorchEnv("testbed", num_envs=2, seed=0)
+    td = env.reset()
+    action = torch.zeros(2, 3, 2)
+    action[1, 2, 0] = float("nan")
+    with pytest.raises(ValueError, match="1 of 12 action values are NaN or inf"):
+        env.step(td.set((GROUP, "action"), action))
+    assert bool(torch.isfinite(env.fleet.global_state()).all())

@@ -108,3 +108,12 @@ def test_torchrl_pettingzoo_wrapper_masks_the_non_learners():
     mask, learning = td["next", "car", "mask"], td["next", "car", "info", "learning"]
     assert torch.equal(mask, learning) and bool((mask.sum(-1) == 3).all())
     assert len({tuple(m.tolist()) for m in mask}) > 1  # new humans drawn in later episodes
+
+
+def test_a_non_finite_action_stops_the_step():
+    env = FleetParallelEnv("testbed", seed=0)
+    env.reset(seed=0)
+    actions = {a: np.zeros(2, dtype=np.float32) for a in env.agents}
+    actions[env.agents[0]] = np.array([np.nan, 0.0], dtype=np.float32)
+    with pytest.raises(ValueError, match="NaN or inf"):
+        env.step(actions)

@@ -4,12 +4,13 @@
     marlcc-train evaluate --onnx runs/testbed_benchmarl_mappo_s1/policy.onnx
 
 `trainer.ecosystem.benchmarl_runner.run` builds a BenchMARL `Experiment` on `FleetTask` with the settings
-of `BaselineArgs` (by default the batch, epochs and minibatches of our PPO, so frames mean the same on both
-sides), trains it, and writes into the run directory: BenchMARL's own folder (its CSV logs, config and
-checkpoint), `progress.csv` in `marlcc-train train`'s columns (for `marlcc-train plot`), `summary.json`
-(frames, wall time, frames/s, BenchMARL's last evaluation) and `policy.onnx`: the deterministic policy of
-the shared-parameter actor, exported with the layout metadata like ours, after a check that it reproduces
-BenchMARL's own deterministic action.
+of `BaselineArgs` (by default the batch, epochs, minibatches and gamma of our PPO, so frames mean the same on
+both sides, and BenchMARL's own learning rate), trains it (a NaN or inf loss stops it with an error), and
+writes into the run directory: BenchMARL's own folder (its CSV logs, config and checkpoint), `progress.csv`
+in `marlcc-train train`'s columns (for `marlcc-train plot`), `summary.json` (frames, wall time, frames/s,
+BenchMARL's last evaluation) and `policy.onnx`: the deterministic policy of the shared-parameter actor,
+exported with the layout metadata like ours, after a check that it reproduces BenchMARL's own deterministic
+action.
 
 The paper's MADDPG baseline: `--algorithm maddpg --memory-size 500000 --train-batch-size 256`. BenchMARL's
 MADDPG explores with annealed additive Gaussian noise, not Ornstein-Uhlenbeck noise (not configurable there).
@@ -51,8 +52,9 @@ class BaselineArgs:
     """on-policy: minibatches per pass"""
     gamma: float = 0.995
     """discount factor (ours)"""
-    learning_rate: float = 3e-4
-    """Adam learning rate (ours; BenchMARL's default is 5e-5)"""
+    learning_rate: float = 5e-5
+    """Adam learning rate (BenchMARL's default; ours is 3e-4). BenchMARL's PPO normalises no advantage and
+    bounds no scale: at 3e-4 its MAPPO on testbed diverged (KL 0.4-5 per update, a NaN loss at iteration 7)"""
     reward: str = ""
     """team or local ('' : local for ippo, as our IPPO; team otherwise)"""
     memory_size: int = 1_000_000
@@ -136,7 +138,10 @@ def main(ns: argparse.Namespace) -> int:
         raise SystemExit(f"marlcc-train baseline: {err.name} is missing; install the ecosystem extra: "
                          "pip install 'marlcc[train,ecosystem]'") from None
     run_dir = ns.run_dir or ns.runs_root / args.run_name
-    summary = benchmarl_runner.run(args, run_dir)
+    try:
+        summary = benchmarl_runner.run(args, run_dir)
+    except benchmarl_runner.Diverged as err:
+        raise SystemExit(f"marlcc-train baseline: {err}; progress so far: {run_dir / 'progress.csv'}") from None
     print(json.dumps(summary, indent=2), file=sys.stdout)
     print(f"evaluate: marlcc-train evaluate --onnx {summary['policy']}", file=sys.stderr)
     return 0

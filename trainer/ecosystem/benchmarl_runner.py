@@ -18,7 +18,22 @@ from marlcc.trainer.ecosystem.baseline import BaselineArgs
 from marlcc.trainer.ecosystem.torchrl_env import ACTION_GRID, GROUP
 
 DISCRETE = ("qmix",)
-CSV_FIELDS = ("iteration", "global_step", "wall_s", "episode_return", "episodes", "frames_per_s")
+CSV_FIELDS = ("iteration", "global_step", "wall_s", "episode_return", "episodes", "frames_per_s", "approx_kl",
+              "clipfrac")
+"""`marlcc-train train`'s progress.csv columns that BenchMARL's losses give (approx_kl, clipfrac: PPO only)."""
+
+
+class Diverged(RuntimeError):
+    """A BenchMARL loss became NaN or inf: the run cannot recover (its parameters are NaN from there on)."""
+
+
+def check_losses(training_td, iteration: int) -> None:
+    """Raise `Diverged` naming the first non-finite loss of an iteration's stacked training values."""
+    for key, value in training_td.items(True, True):
+        name = key if isinstance(key, str) else key[-1]
+        if name.startswith("loss") and not bool(torch.isfinite(value).all()):
+            raise Diverged(f"BenchMARL's loss {name} is NaN or inf at iteration {iteration}: the run diverged "
+                           "(try a smaller --learning-rate or fewer --update-epochs)")
 
 
 def experiment_config(args: BaselineArgs, save_folder: pathlib.Path):
@@ -142,13 +157,17 @@ class ProgressLog(Callback):
         now = time.monotonic()
         self.iteration += 1
         self.frames += self.pending["frames"]
+        mean = {k: float(training_td[k].float().mean()) for k in ("kl_approx", "clip_fraction")
+                if k in training_td.keys()}
         row = {"iteration": self.iteration, "global_step": self.frames,
                "wall_s": round(now - self.start - self.eval_s, 2), "episode_return": self.pending["episode_return"],
                "episodes": self.pending["episodes"],
-               "frames_per_s": round(self.pending["frames"] / max(now - self.last_time, 1e-9), 1)}
+               "frames_per_s": round(self.pending["frames"] / max(now - self.last_time, 1e-9), 1),
+               "approx_kl": mean.get("kl_approx", ""), "clipfrac": mean.get("clip_fraction", "")}
         self.last_time, self.train_s = now, row["wall_s"]
         with self.path.open("a", newline="") as fh:
             csv.DictWriter(fh, fieldnames=CSV_FIELDS).writerow(row)
+        check_losses(training_td, self.iteration)
 
     def on_evaluation_end(self, rollouts) -> None:
         now = time.monotonic()

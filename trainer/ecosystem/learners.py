@@ -27,6 +27,18 @@ def learner_slots(mask: torch.Tensor, count: int | None = None) -> torch.Tensor:
     return order[:, :want]
 
 
+def check_actions(action: torch.Tensor | np.ndarray) -> None:
+    """Raise ValueError when an outside learner's action holds NaN or inf.
+
+    The simulator would carry a NaN action into the car's state and from there into every observation and
+    reward, silently; a learner that diverged must stop at the step it happened instead."""
+    finite = torch.isfinite(action) if isinstance(action, torch.Tensor) else np.isfinite(np.asarray(action, float))
+    if not bool(finite.all()):
+        bad = int((~finite).sum())
+        raise ValueError(f"{bad} of {finite.size if isinstance(finite, np.ndarray) else finite.numel()} action "
+                         "values are NaN or inf: the learner diverged (or sent a malformed action)")
+
+
 def copy_seed(seed: int | None) -> int:
     """The seed of one env copy: `seed` itself, or fresh OS entropy when None (gymnasium's convention), so
     copies built without a seed differ and copies built with seeds `base + index` are reproducible."""

@@ -27,7 +27,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from marlcc.trainer.ecosystem.learners import copy_seed, learner_slots
+from marlcc.trainer.ecosystem.learners import check_actions, copy_seed, learner_slots
 from marlcc.trainer.sim.env import FleetEnv, SimConfig
 
 GROUP = "agents"
@@ -111,6 +111,7 @@ class FleetTorchEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         fleet, slots = self.fleet, self.slots
         action = tensordict.get((GROUP, "action"))
+        check_actions(action)
         action = action.clamp(-1.0, 1.0) if self.continuous_actions else self._grid[action.long()]
         physical = torch.zeros(self.batch_size[0], fleet.num_agents, fleet.action_dim, device=self.device)
         physical.scatter_(1, slots.unsqueeze(-1).expand(-1, -1, fleet.action_dim), action.float() * self._scale)

@@ -35,7 +35,7 @@ import torch
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from marlcc.trainer.ecosystem.learners import copy_seed
+from marlcc.trainer.ecosystem.learners import check_actions, copy_seed
 from marlcc.trainer.sim.env import FleetEnv, SimConfig
 
 AGENT_MODES = ("learners", "all")
@@ -105,6 +105,7 @@ class FleetParallelEnv(ParallelEnv):
         for i, a in enumerate(self.possible_agents):
             if a in actions:
                 act[0, i] = np.clip(np.asarray(actions[a], dtype=np.float32), -1.0, 1.0) * self._scale
+        check_actions(act)
         res = self.env.step(torch.as_tensor(act, device=self.env.device))
         done = bool(res.done[0])
         terminated = bool(res.info["terminated"][0])

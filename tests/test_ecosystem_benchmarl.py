@@ -62,3 +62,23 @@ def test_benchmarl_mappo_baseline_then_evaluate(tmp_path, capsys):
                      "--env", "horizon_s=4", "--json", str(report)]) == 0
     evaluated = json.loads(report.read_text())
     assert evaluated["aggregate"]["episodes"] == 2 and evaluated["scenario"] == "testbed"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algorithm", ["ippo", "maddpg", "masac", "qmix"])
+def test_every_other_benchmarl_algorithm_trains_exports_and_evaluates(algorithm, tmp_path, capsys):
+    """One iteration of each other algorithm through `marlcc-train baseline` (off-policy ones with a small replay
+    and a few gradient steps): the export matches BenchMARL's deterministic policy (checked inside the command)
+    and `marlcc-train evaluate` drives the exported policy."""
+    run_dir = tmp_path / algorithm
+    assert cli.main(["baseline", "--library", "benchmarl", "--algorithm", algorithm, "--scenario", "testbed",
+                     "--budget", "256", "--num-envs", "4", "--num-steps", "64", "--update-epochs", "1",
+                     "--num-minibatches", "2", "--optimizer-steps", "4", "--train-batch-size", "64",
+                     "--memory-size", "2048", "--eval-episodes", "1", "--env", "horizon_s=2", "--run-dir",
+                     str(run_dir)]) == 0
+    assert json.loads((run_dir / "summary.json").read_text())["frames"] == 256
+    capsys.readouterr()
+    report = tmp_path / "eval.json"
+    assert cli.main(["evaluate", "--onnx", str(run_dir / "policy.onnx"), "--episodes", "1", "--num-envs", "1",
+                     "--env", "horizon_s=2", "--json", str(report)]) == 0
+    assert json.loads(report.read_text())["aggregate"]["episodes"] == 1

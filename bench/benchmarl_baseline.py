@@ -55,6 +55,8 @@ def main() -> None:
     p.add_argument("--epochs", type=int, default=10)
     p.add_argument("--minibatches", type=int, default=16)
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads of each side (1: two threads on a busy 2-core machine ran 4-5x slower)")
     p.add_argument("--episodes", type=int, default=10, help="evaluation episodes of each policy")
     p.add_argument("--eval-seed", type=int, default=1000)
     p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/bench_benchmarl"))
@@ -64,7 +66,7 @@ def main() -> None:
         shutil.rmtree(a.out)
     common = ["--scenario", a.scenario, "--budget", str(a.budget), "--num-envs", str(a.envs), "--num-steps",
               str(a.steps), "--update-epochs", str(a.epochs), "--num-minibatches", str(a.minibatches), "--seed",
-              str(a.seed)]
+              str(a.seed), "--torch-threads", str(a.threads)]
     ours_dir, theirs_dir = a.out / "ours_mappo", a.out / "benchmarl_mappo"
     ours_cmd = [str(BIN / "marlcc-train"), "train", "--algorithm", "mappo", *common, "--run-dir", str(ours_dir),
                 "--no-tensorboard", "--quiet"]

@@ -1,5 +1,7 @@
 """The runtime end to end on pty loopback devices and loopback Zenoh: nothing but bytes in, commands out."""
 
+import json
+import math
 import threading
 import time
 
@@ -8,10 +10,11 @@ import pytest
 import zenoh
 
 from marlcc.shared import belief, topics
+from marlcc.vehicle import log_schema
 from marlcc.vehicle.hil_sim.loopback import LoopbackWorld
 from marlcc.vehicle.peers import zenoh_config
 from marlcc.vehicle.ratekeeper import RateKeeper
-from marlcc.vehicle.recorder import Recorder, read_log
+from marlcc.vehicle.recorder import Recorder, dumps, loads, read_log
 from marlcc.vehicle.runtime import Runtime
 
 pytestmark = pytest.mark.timeout(120)
@@ -119,6 +122,25 @@ def test_imu_unplugged_mid_run_gives_a_controlled_stop_and_the_loop_keeps_runnin
     log = next(tmp_path.glob("*.mcap"))
     ticks = [r for topic, r in read_log(log) if topic == "/tick"]
     assert len(ticks) > 20 and ticks[-1]["command"]["state"] == "imu_stale"
+    assert_log_follows_its_schemas(log)
+
+
+def assert_log_follows_its_schemas(log):
+    """Every channel of a car's log has its named JSON Schema, and every message (as the `mcap` library reads
+    it, standard JSON) is valid under it; the Foxglove channels are there: the track once, a pose per tick."""
+    import jsonschema
+    from mcap.reader import make_reader
+
+    counts: dict[str, int] = {}
+    with log.open("rb") as fh:
+        for schema, channel, message in make_reader(fh).iter_messages():
+            assert schema is not None and schema.encoding == "jsonschema" and channel.message_encoding == "json"
+            assert (schema.name, json.loads(schema.data)) == log_schema.CHANNELS[channel.topic]
+            jsonschema.validate(json.loads(message.data), json.loads(schema.data),
+                                cls=jsonschema.Draft202012Validator)
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    assert counts["/config"] == 1 and counts["/track"] == 1 and counts["/event"] == 1
+    assert counts["/pose"] == counts["/tick"] > 20
 
 
 def test_rate_keeper_counts_missed_deadlines_and_reports_lag():
@@ -188,3 +210,31 @@ def test_policy_drives_through_feedback_linearization_and_cacc_takes_over_from_a
     else:
         assert controller == "policy" and rt.brain.fallbacks == 0
         assert max(s for _, s, _ in car.commands) > 0.2  # the policy's +0.3 * 2 m/s^2 along-track pushes it on
+
+
+def test_log_json_is_standard_and_gives_back_the_floats_it_logged():
+    record = {"ranges": {"front": float("inf")}, "mean": np.array([1.5, float("nan"), -float("inf")]),
+              "state": "ok", "age_s": 0.25}
+    data = dumps(record)
+    json.loads(data, parse_constant=lambda token: pytest.fail(f"bare {token} in the log"))  # standard JSON
+    back = loads(data)
+    assert back["ranges"]["front"] == float("inf") and back["mean"][0] == 1.5 and math.isnan(back["mean"][1])
+    assert back["mean"][2] == -float("inf") and back["state"] == "ok" and back["age_s"] == 0.25
+
+
+def test_pose_is_the_belief_in_the_track_frame_and_the_scene_draws_the_walls():
+    from marlcc.shared import track
+
+    ring = track.ring(circumference_m=20.0, lane_width_m=1.0)
+    s, d, e_psi = 3.0, 0.2, 0.1
+    pose = log_schema.pose_in_frame(ring, np.array([s, d, e_psi, 1.0, 0.0]), 12.5)
+    x, y, heading = ring.to_world(np.array(s), np.array(d))
+    p, q = pose["pose"]["position"], pose["pose"]["orientation"]
+    assert (p["x"], p["y"]) == pytest.approx((float(x), float(y)))
+    assert pose["timestamp"] == {"sec": 12, "nsec": 5 * 10**8} and pose["frame_id"] == "track"
+    assert 2 * math.atan2(q["z"], q["w"]) == pytest.approx(float(heading) + e_psi)
+    assert log_schema.pose_in_frame(ring, np.array([float("nan"), 0, 0, 0, 0]), 1.0) is None
+    scene = log_schema.track_scene(ring, 1.0)
+    walls, centre = scene["entities"][0]["lines"]
+    assert walls["type"] == 2 and len(walls["points"]) == 2 * len(ring.walls)
+    assert centre["type"] == 0 and centre["points"][0] == centre["points"][-1]  # a closed track's loop

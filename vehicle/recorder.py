@@ -1,7 +1,8 @@
 """Per-run log of every tick (inputs, belief, observation, action, command) as MCAP.
 
 One file per run; JSON messages on a few channels (`/config` once, `/tick` every tick, `/event`
-for rare things). Written unchunked-then-flushed: `maybe_flush` closes the chunk in progress and
+for rare things, and Foxglove's `/pose` and `/track`), each with its JSON Schema (`vehicle.log_schema`).
+Written unchunked-then-flushed: `maybe_flush` closes the chunk in progress and
 flushes the file at least every `flush_period_s`, so a crash loses at most that much. `read_log`
 reads a complete or a truncated (crashed) log.
 """
@@ -9,6 +10,7 @@ reads a complete or a truncated (crashed) log.
 from __future__ import annotations
 
 import json
+import re
 import struct
 from collections.abc import Iterator
 from pathlib import Path
@@ -20,8 +22,11 @@ from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-TOPICS = ("/config", "/tick", "/event")
-_SCHEMA = json.dumps({"type": "object"}).encode()
+from marlcc.vehicle.log_schema import CHANNELS
+
+TOPICS = tuple(CHANNELS)
+_BARE = re.compile(rb"(?<=[\[,:])(-?Infinity|NaN)(?=[,\]}])")
+_QUOTED = re.compile(rb'(?<=[\[,:])"(-?Infinity|NaN)"(?=[,\]}])')
 
 
 def _encode_default(value: Any) -> Any:
@@ -31,8 +36,16 @@ def _encode_default(value: Any) -> Any:
 
 
 def dumps(record: Any) -> bytes:
-    """Compact JSON; numpy arrays as lists; non-finite floats as Infinity/NaN (Python's json reads them)."""
-    return json.dumps(record, separators=(",", ":"), default=_encode_default).encode()
+    """Compact, standard JSON; numpy arrays as lists; a non-finite float as the string "NaN", "Infinity" or
+    "-Infinity" (standard JSON has none: Foxglove and other readers would reject Python's bare tokens)."""
+    return _BARE.sub(rb'"\1"', json.dumps(record, separators=(",", ":"), default=_encode_default).encode())
+
+
+def loads(data: bytes) -> Any:
+    """`dumps`'s inverse: the strings "NaN", "Infinity", "-Infinity" in value places become floats again, so a
+    replay sees exactly the floats that were logged (a string value that is exactly one of them reads as the
+    float too: the car logs no such string)."""
+    return json.loads(_QUOTED.sub(rb"\1", data))
 
 
 class Recorder:
@@ -42,8 +55,11 @@ class Recorder:
         self._file = self.path.open("wb")
         self._writer = Writer(self._file, chunk_size=1 << 20, compression=CompressionType.NONE)
         self._writer.start(profile="", library="marlcc-vehicle")
-        schema = self._writer.register_schema(name="marlcc.json", encoding="jsonschema", data=_SCHEMA)
-        self._channels = {t: self._writer.register_channel(t, "json", schema) for t in TOPICS}
+        self._channels = {}
+        for topic, (name, schema) in CHANNELS.items():
+            schema_id = self._writer.register_schema(name=name, encoding="jsonschema",
+                                                     data=json.dumps(schema).encode())
+            self._channels[topic] = self._writer.register_channel(topic, "json", schema_id)
         self._flush_period_s = flush_period_s
         self._last_flush_s: float | None = None
         self._seq = 0
@@ -80,6 +96,6 @@ def read_log(path: str | Path) -> Iterator[tuple[str, dict[str, Any]]]:
                 if isinstance(rec, Channel):
                     channels[rec.id] = rec.topic
                 elif isinstance(rec, Message):
-                    yield channels[rec.channel_id], json.loads(rec.data)
+                    yield channels[rec.channel_id], loads(rec.data)
         except (McapError, EOFError, ValueError, KeyError, struct.error):
             return

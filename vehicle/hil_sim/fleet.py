@@ -62,6 +62,7 @@ from marlcc.vehicle.peers import (
     common_name,
     zenoh_config,
 )
+from marlcc.vehicle.recorder import loads as status_json_loads
 from marlcc.vehicle.simclock import ClockWriter
 
 DEFAULT_POLICY = "models/testbed.onnx"
@@ -556,7 +557,7 @@ class Fleet:
         rec = self.records[car]
         text = self.monitor.table.roster.open_status(car, payload)
         try:
-            status = json.loads(text.decode()) if text is not None else None
+            status = status_json_loads(text) if text is not None else None
         except (UnicodeDecodeError, json.JSONDecodeError):
             status = None
         wall = status.get("wall_s") if isinstance(status, dict) else None

@@ -248,3 +248,26 @@ def test_a_car_process_under_a_notify_socket_is_ready_pings_and_stops_on_sigterm
 def up_and_pinging(heard: list[str]) -> bool:
     """READY=1 came, and a WATCHDOG=1 after it."""
     return "READY=1" in heard and "WATCHDOG=1" in heard[heard.index("READY=1"):]
+
+
+def test_udev_rules_name_every_device_the_example_config_uses():
+    """`vehicle/deploy/99-marlcc.rules` gives each serial device one stable /dev/marlcc-* name, and the example
+    config uses exactly those names (a renamed rule or port shows up here, not on the car)."""
+    import re
+
+    from marlcc.vehicle.config import load_config
+
+    rules = (EXAMPLE.parent / "deploy" / "99-marlcc.rules").read_text().splitlines()
+    links, uarts = [], []
+    for line in (r for r in rules if r.strip() and not r.lstrip().startswith("#")):
+        keys = dict(re.fullmatch(r'([A-Z_]+(?:\{\w+\})?)(==|\+=|=)"([^"]*)"', item.strip()).group(1, 3)
+                    for item in line.split(", "))
+        assert keys["SUBSYSTEM"] == "tty" and keys["GROUP"] == "dialout" and keys["MODE"] == "0660", line
+        links.append(keys["SYMLINK"])
+        if "KERNELS" in keys:
+            uarts.append(keys["KERNELS"])
+    assert len(set(links)) == len(links) == 7 and all(name.startswith("marlcc-") for name in links)
+    assert len(set(uarts)) == 5  # one PL011 per range finder
+    cfg = load_config(EXAMPLE)
+    ports = [cfg.devices.imu, cfg.devices.motor, *cfg.devices.ultrasonic.values()]
+    assert sorted(ports) == sorted(f"/dev/{name}" for name in links)

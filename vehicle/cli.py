@@ -7,6 +7,7 @@
     marlcc-vehicle keys --out car3.key --id 3        create a car's signing key, print its roster line
     marlcc-vehicle install-service --id 3 --config /home/pi/car.toml --user pi
                                                      write the systemd unit that runs this car at boot
+    marlcc-vehicle calibrate --config car.toml       steering centre and end stops, ESC neutral and gain -> config
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ COMMANDS = {
     "replay": "re-run estimator and controller on a recorded log and report differences",
     "keys": "create a car's Ed25519 signing key file and print its public key as a roster line",
     "install-service": "write the systemd unit (Type=notify, watchdog, restart on failure) that runs this car",
+    "calibrate": "walk through steering centre and end stops, ESC neutral and forward gain; write them to the config",
 }
 DEFAULT_CONFIG = "car.toml"
 
@@ -37,8 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
         "in a UKF, exchanges beliefs with peers over Zenoh, runs the ONNX policy and drives the motor "
         "controller through feedback linearization and a safety guard.",
         epilog="commands:\n" + "\n".join(f"  {k:<16} {v}" for k, v in COMMANDS.items())
-        + "\n\n`marlcc-vehicle probe --help`, `replay --help`, `keys --help` and `install-service --help` give "
-        "their options.",
+        + "\n\n`marlcc-vehicle probe --help`, `replay --help`, `keys --help`, `install-service --help` and "
+        "`calibrate --help` give their options.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("command", nargs="?", choices=["run"], default="run", help="run (default)")
@@ -96,6 +98,65 @@ def install_service_parser() -> argparse.ArgumentParser:
                    help=f"WatchdogSec: restart the car when its loop stalls this long (default {DEFAULT_WATCHDOG_S:g})")
     p.add_argument("--force", action="store_true", help="overwrite an existing unit file")
     return p
+
+
+def calibrate_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="marlcc-vehicle calibrate", description=COMMANDS["calibrate"],
+        epilog="Put the car on a stand first (driven wheels off the ground). At each pulse prompt: Enter accepts, "
+        "+N/-N nudges by N us, a number sets the pulse, q aborts with the config unchanged. Both channels are "
+        "sent neutral at the end. The config is rewritten from its parsed values (comments are not kept); the "
+        "file written over is kept as <config>.bak.")
+    p.add_argument("--config", default=DEFAULT_CONFIG, help=f"the car's TOML config (default ./{DEFAULT_CONFIG})")
+    p.add_argument("--port", default=None, help="the Maestro's port (default: devices.motor of the config)")
+    p.add_argument("--out", default=None, help="write the calibrated config here (default: over --config)")
+    return p
+
+
+def calibrate(argv: list[str], ask=input, say=print) -> int:
+    args = calibrate_parser().parse_args(argv)
+    import dataclasses
+    import shutil
+
+    from marlcc.vehicle import calibrate as cal
+    from marlcc.vehicle.config import ConfigError, load_config, write_config
+    from marlcc.vehicle.drivers.serial_port import SerialWriter
+
+    name = "marlcc-vehicle calibrate"
+    try:
+        cfg = load_config(args.config)
+    except ConfigError as exc:
+        print(f"{name}: bad config: {exc}", file=sys.stderr)
+        return 2
+    port = args.port or cfg.devices.motor
+    writer = SerialWriter(port, cfg.devices.motor_baud)
+    if not writer.open(time.monotonic()):
+        print(f"{name}: cannot open the Maestro at {port}", file=sys.stderr)
+        return 2
+    send = cal.maestro_sender(lambda data: writer.write(data, time.monotonic()))
+    new = None
+    try:
+        new = cal.run(cal.Session(send, ask, say), cfg.calibration, cfg.vehicle.max_steer_rad)
+    except cal.Aborted:
+        say("aborted: the config is unchanged")
+    except (OSError, ValueError) as exc:
+        print(f"{name}: {exc}; the config is unchanged", file=sys.stderr)
+    finally:
+        final = new or cfg.calibration
+        for servo in (final.steering, final.throttle):
+            writer.write(servo.to_maestro().neutral(), time.monotonic())
+        writer.close()
+    if new is None:
+        return 1
+    out = Path(args.out or args.config)
+    if out.exists():
+        shutil.copyfile(out, out.with_name(out.name + ".bak"))
+    write_config(dataclasses.replace(cfg, calibration=new), out)
+    for label, servo in (("steering", new.steering), ("throttle", new.throttle)):
+        say(f"{label}: channel {servo.channel}, neutral {servo.neutral_us:.0f} us, {servo.us_per_unit:.1f} us per "
+            f"{'rad' if label == 'steering' else 'm/s'}, limits {servo.min_us:.0f}-{servo.max_us:.0f} us")
+    say(f"wrote {out}")
+    return 0
 
 
 def _load(args: argparse.Namespace):
@@ -309,6 +370,8 @@ def main(argv: list[str] | None = None) -> int:
         return keys(argv[1:])
     if argv and argv[0] == "install-service":
         return install_service(argv[1:])
+    if argv and argv[0] == "calibrate":
+        return calibrate(argv[1:])
     args = build_parser().parse_args(argv)
     if args.verbose:
         logging.getLogger().setLevel(logging.DEBUG)

@@ -5,8 +5,9 @@ lateral offset (left positive, REP-103) and heading error relative to the centre
 `to_world` and `curvature_at` are written against the array module (numpy or torch);
 `to_track` (a projection with a search over segments) is numpy, for the car and the HIL world.
 
-The two shipped maps: `ring` (a circular road, the platoon scenario) and `testbed`, the toy
-figure-eight with one crossing that the HIL world and the trainer's testbed scenario both use.
+The two built-in maps: `ring` (a circular road, the platoon scenario) and `testbed`, the toy
+figure-eight with one crossing that the HIL world and the trainer's testbed scenario both use. A user's
+own layout comes from a TOML file (`shared.track_file`, `by_name("path.toml")`).
 """
 
 from __future__ import annotations
@@ -94,6 +95,11 @@ class Track:
     closed: bool = False
     wall_step_m: float = field(default=0.25, compare=False)
     """Spacing of wall vertices along arcs (walls are polylines for ray casting)."""
+    grid_s_m: tuple[float, ...] = field(default=(), compare=False)
+    """The starting grid (along-track m of car 0, 1, ...) a track file gives; empty: evenly spaced, away from
+    the crossings (`start_grid`)."""
+    source: str = field(default="", compare=False)
+    """The track file this map was read from ('' for the built-in maps): what a car's config names."""
 
     @cached_property
     def arrays(self) -> TrackArrays:
@@ -271,13 +277,35 @@ def testbed(loop_radius_m: float = 1.2, lane_width_m: float = 0.6) -> Track:
     )
 
 
+def start_grid(track: Track, cars: int, candidates: int = 200) -> np.ndarray:
+    """The starting grid [cars] (along-track m): the track file's `grid_s_m` when it has a place for every car,
+    else evenly spaced positions phased to keep every car farthest from the crossings."""
+    if len(track.grid_s_m) >= cars:
+        return np.array(track.grid_s_m[:cars], dtype=float)
+    spacing = track.length_m / cars
+    conflicts = np.array([s for pair in track.conflict_points for s in pair])
+    phases = np.linspace(0.0, spacing, candidates, endpoint=False)
+    s = phases[:, None] + spacing * np.arange(cars)[None, :]
+    if conflicts.size == 0:
+        return s[0]
+    lap = track.length_m
+    dist = np.abs((s[:, :, None] - conflicts[None, None, :] + 0.5 * lap) % lap - 0.5 * lap)
+    return s[int(np.argmax(dist.min(axis=(1, 2))))]
+
+
 TRACKS = {"ring": ring, "testbed": testbed}
-"""Map name -> factory with defaults: the names a car's config may give."""
+"""Map name -> factory with defaults: the built-in names a car's config may give (or a track file)."""
 
 
 def by_name(name: str) -> Track:
-    """The named shipped map, or a ValueError that lists the known names."""
+    """The named built-in map, or the map of a track file (a path ending in .toml, `shared.track_file`);
+    a ValueError that lists the known names, or the file's one-line error."""
+    if name.endswith(".toml"):
+        from marlcc.shared.track_file import load_track
+
+        return load_track(name)
     try:
         return TRACKS[name]()
     except KeyError:
-        raise ValueError(f"unknown track {name!r}; known: {', '.join(sorted(TRACKS))}") from None
+        raise ValueError(f"unknown track {name!r}; known: {', '.join(sorted(TRACKS))}, or a track file "
+                         "(.toml)") from None

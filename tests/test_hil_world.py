@@ -7,8 +7,9 @@ import pytest
 
 from marlcc.shared import model, sensors
 from marlcc.shared import track as tracks
+from marlcc.shared.track import start_grid
 from marlcc.shared.xp import wrap_angle
-from marlcc.vehicle.hil_sim.world import World, WorldConfig, contacts, footprints, segments_intersect, start_positions
+from marlcc.vehicle.hil_sim.world import World, WorldConfig, contacts, footprints, segments_intersect
 
 TRACK = tracks.testbed()
 
@@ -19,8 +20,8 @@ def quiet_world(cars: int = 5, **kw) -> World:
     return World(TRACK, cfg)
 
 
-def test_start_positions_even_and_clear_of_the_crossing():
-    s = start_positions(TRACK, 5)
+def test_start_grid_even_and_clear_of_the_crossing():
+    s = start_grid(TRACK, 5)
     spacing = np.diff(np.append(s, s[0] + TRACK.length_m))
     assert np.allclose(spacing, TRACK.length_m / 5)
     conflicts = np.array(TRACK.conflict_points).ravel()
@@ -31,7 +32,7 @@ def test_start_positions_even_and_clear_of_the_crossing():
 def test_cars_are_randomized_and_start_near_their_grid_pose_not_on_it():
     w = World(TRACK, WorldConfig(seed=3))
     assert np.ptp(w.params.tau_speed_s) > 0 and np.ptp(w.params.friction_mu) > 0
-    assert np.allclose(w.grid_s, start_positions(TRACK, 5))
+    assert np.allclose(w.grid_s, start_grid(TRACK, 5))
     s, d, e = TRACK.to_track(w.x[:, 0], w.x[:, 1], w.x[:, 2])
     ds = (s - w.grid_s + TRACK.length_m / 2) % TRACK.length_m - TRACK.length_m / 2
     cfg = w.config

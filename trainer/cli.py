@@ -34,6 +34,7 @@ COMMANDS = {
     "plot": "training curves over seeds with confidence bands (PNG)",
     "export": "write the deterministic belief-conditioned actor to ONNX with layout metadata",
     "baseline": "train an outside library's algorithm (BenchMARL) on a scenario and export its policy",
+    "plot-track": "draw a track (a built-in map or a track file): walls, centre line, crossings, starting grid",
 }
 
 
@@ -124,6 +125,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--eval-episodes", type=int, default=8, help="episodes of each periodic evaluation")
     train.add_argument("--eval-seed", type=int, default=500,
                        help="seed of the periodic evaluation (a validation seed: keep it apart from the final one)")
+    train.add_argument("--track", default=None, metavar="FILE",
+                       help="testbed scenario: drive on this map instead of the figure-eight (a track file, "
+                            "shared/tracks/*.toml, or a built-in name); the same as --env track=FILE")
     train.add_argument("--no-tensorboard", action="store_true", help="CSV log only")
     train.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -161,6 +165,11 @@ def build_parser() -> argparse.ArgumentParser:
     from marlcc.trainer.ecosystem import baseline
 
     baseline.add_options(sub.add_parser("baseline", help=COMMANDS["baseline"]))
+
+    pt = sub.add_parser("plot-track", help=COMMANDS["plot-track"])
+    pt.add_argument("track", help="testbed, ring, or a track file (.toml)")
+    pt.add_argument("--out", type=pathlib.Path, default=None, help="PNG to write (default <track name>.png)")
+    pt.add_argument("--cars", type=int, default=5, help="cars on the starting grid drawn (default 5)")
     return parser
 
 
@@ -215,6 +224,10 @@ def cmd_train(ns: argparse.Namespace, out: TextIO = sys.stderr) -> int:
     fields = {f.name for f in dataclasses.fields(ppo.Args)}
     values = {k: v for k, v in vars(ns).items() if k in fields}
     values["env_kwargs"] = _parse_env_kwargs(ns.env_kwargs)
+    if ns.track is not None:
+        if values.get("scenario") != "testbed":
+            raise SystemExit(f"marlcc-train: --track works with --scenario testbed, not {values.get('scenario')!r}")
+        values["env_kwargs"]["track"] = ns.track
     values["reward_weights"] = _parse_env_kwargs(ns.reward_weights)
     if values.get("total_env_steps") is None:
         values.pop("total_env_steps")
@@ -388,10 +401,24 @@ def cmd_baseline(ns: argparse.Namespace) -> int:
     return baseline.main(ns)
 
 
+def cmd_plot_track(ns: argparse.Namespace) -> int:
+    from marlcc.shared.track import by_name, start_grid
+    from marlcc.trainer import plots
+
+    try:
+        track = by_name(ns.track)
+    except ValueError as exc:
+        raise SystemExit(f"marlcc-train plot-track: {exc}") from None
+    out = plots.plot_track(track, ns.out or pathlib.Path(f"{track.name}.png"), start_grid(track, ns.cars))
+    print(f"{track.name}: lap {track.length_m:.2f} m, lane {track.lane_width_m:g} m, "
+          f"{len(track.conflict_points)} crossing(s); wrote {out}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ns = build_parser().parse_args(argv)
     handlers = {"train": cmd_train, "evaluate": cmd_evaluate, "plot": cmd_plot, "export": cmd_export,
-                "baseline": cmd_baseline}
+                "baseline": cmd_baseline, "plot-track": cmd_plot_track}
     return handlers[ns.command](ns)
 
 

@@ -105,3 +105,41 @@ def plot_curves(csv_paths: Iterable[pathlib.Path], out: pathlib.Path, metric: st
     fig.savefig(out, dpi=120)
     plt.close(fig)
     return {k: len(v) for k, v in groups.items()}
+
+
+def plot_track(track, out: pathlib.Path, grid_s: Sequence[float] = ()) -> pathlib.Path:
+    """A PNG of a `shared.track.Track`: the walls (grey, as the HIL plot draws them), the centre line with the
+    direction of travel, the crossings (red) and the starting grid (numbered dots); returns `out`."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 7))
+    for x1, y1, x2, y2 in track.walls:
+        ax.plot([x1, x2], [y1, y2], color="0.45", lw=1.5)
+    _, centre = track.centreline(min(0.05, track.length_m / 400))
+    ax.plot(centre[:, 0], centre[:, 1], color="0.75", lw=0.8, ls="--")
+    arrows = np.linspace(0.0, track.length_m, 12, endpoint=False)
+    x, y, heading = track.to_world(arrows, np.zeros_like(arrows))
+    ax.quiver(x, y, np.cos(heading), np.sin(heading), color="0.3", scale=30, width=0.004)
+    for a, _ in track.conflict_points:
+        cx, cy, _ = track.to_world(np.array(a), np.array(0.0))
+        ax.plot(float(cx), float(cy), "o", ms=12, mfc="none", mec="tab:red")
+    if len(grid_s):
+        gx, gy, _ = track.to_world(np.asarray(grid_s, float), np.zeros(len(grid_s)))
+        ax.plot(gx, gy, "o", color="tab:blue")
+        for k, (px, py) in enumerate(zip(gx, gy, strict=True)):
+            ax.annotate(str(k), (px, py), textcoords="offset points", xytext=(4, 4), fontsize=8, color="tab:blue")
+    source = f" ({pathlib.Path(track.source).name})" if track.source else ""
+    ax.set_title(f"{track.name}{source}: lap {track.length_m:.2f} m, lane {track.lane_width_m:g} m, "
+                 f"{len(track.conflict_points)} crossing(s)")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.grid(alpha=0.3)
+    out = pathlib.Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return out

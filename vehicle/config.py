@@ -37,7 +37,8 @@ class CarSection:
     fleet: str = "default"
     """Fleet name: the middle of every Zenoh key (shared.topics)."""
     track: str = "testbed"
-    """Map the car drives on (shared.track.TRACKS)."""
+    """Map the car drives on: a built-in name (shared.track.TRACKS) or a track file (.toml, shared.track_file;
+    a relative path is relative to the working directory)."""
     path_id: int = 0
     """Which path of the map the track-frame belief refers to (sent in every belief)."""
     params: str = "toy"
@@ -390,7 +391,13 @@ def validate(cfg: CarConfig) -> CarConfig:
     c = cfg.car
     _require(0 <= c.id <= 0xFFFF, "car.id", f"must be in 0..65535, got {c.id}")
     _require(topics.fleet_name_error(c.fleet) is None, "car.fleet", str(topics.fleet_name_error(c.fleet)))
-    _require(c.track in track.TRACKS, "car.track", f"unknown map {c.track!r}; known: {', '.join(sorted(track.TRACKS))}")
+    _require(c.track in track.TRACKS or c.track.endswith(".toml"), "car.track",
+             f"unknown map {c.track!r}; known: {', '.join(sorted(track.TRACKS))}, or a track file (.toml)")
+    if c.track.endswith(".toml"):
+        try:
+            track.by_name(c.track)
+        except ValueError as exc:
+            raise ConfigError(f"car.track: {exc}") from None
     _require(0 <= c.path_id <= 0xFFFF, "car.path_id", f"must be in 0..65535, got {c.path_id}")
     _require(c.params in VEHICLE_PARAMS, "car.params", f"must be one of {', '.join(VEHICLE_PARAMS)}, got {c.params!r}")
     _require(0.0 <= c.target_speed_mps <= VEHICLE_PARAMS[c.params].max_speed_mps, "car.target_speed_mps",

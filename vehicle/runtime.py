@@ -225,7 +225,7 @@ class Runtime:
             self.recorder = Recorder(path, cfg.record.flush_period_s)
             meta = self.policy.metadata if self.policy else None
             self.recorder.write("/config", self.wall(), {"config": cfg.to_dict(), "policy_metadata": meta})
-            self.recorder.write("/track", self.wall(), log_schema.track_scene(cfg.track_map, self.wall()))
+            self.recorder.write("/track", self.wall(), log_schema.track_scene(self.brain.track, self.wall()))
         return self
 
     def close(self) -> None:
@@ -329,7 +329,7 @@ class Runtime:
             "stages_s": {**self.watch.laps, "record": self.last_stages.get("record", 0.0)},
             "cpu_s": self.watch.cpu_s() + self.last_stages.get("record", 0.0),
         })
-        pose = log_schema.pose_in_frame(self.cfg.track_map, est.mean, t.wall_s)
+        pose = log_schema.pose_in_frame(self.brain.track, est.mean, t.wall_s)
         if pose is not None:
             self.recorder.write("/pose", t.wall_s, pose)
         self.recorder.maybe_flush(t.now_s)

@@ -8,6 +8,9 @@
 | reward      | speed tracking (0.9 m/s), close spacing, jerk, fuel, J_safe (headway, crossing), collisions, progress |
 | termination | any collision (car-car or wall) ends the episode; otherwise the 40 s horizon (800 steps at 20 Hz) |
 
+`track` (`marlcc-train train --track FILE`) puts the same cars on another map: a built-in name or a
+track file (`shared.track_file`); its crossings come from its geometry.
+
 The figure-eight crosses itself once (`Track.conflict_points`): the two passes of the lap meet there,
 half a lap apart. Five evenly spaced cars at equal speeds never meet at the crossing (the lap is 2.5
 spacings between the passes); bunching makes them meet, which is what the policy must learn to avoid.
@@ -18,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from marlcc.shared.model import TOY_CAR
-from marlcc.shared.track import testbed
+from marlcc.shared.track import by_name
 from marlcc.trainer.scenarios.base import Conflict, IdmParams, Scenario, Spawn, spread_on_loop
 
 
@@ -26,8 +29,8 @@ class Testbed(Scenario):
     name = "testbed"
 
     def __init__(self, num_agents: int = 5, human_fraction: float = 0.3, target_speed_mps: float = 0.9,
-                 horizon_s: float = 40.0) -> None:
-        track = testbed()
+                 horizon_s: float = 40.0, track: str = "testbed") -> None:
+        track = by_name(track)  # the figure-eight, or a lab's own map from a track file (`--track FILE`)
         self.routes = (track,)
         self.lane_of_route = (0,)
         self.lane_offset_m = (0.0,)

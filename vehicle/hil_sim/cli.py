@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from marlcc.shared.track import by_name
 from marlcc.vehicle.hil_sim import faults as F
 from marlcc.vehicle.hil_sim.fleet import DEFAULT_POLICY, EXIT_STARTUP, Fleet, FleetOptions
 
@@ -27,6 +28,8 @@ def _add_run_arguments(p: argparse.ArgumentParser, spawn: bool) -> None:
                    help="one fault CAR.DEVICE=KIND[:MAGNITUDE][@START[-END]], e.g. 2.imu=stuck@10 (repeatable)")
     p.add_argument("--target-speed", type=float, help="cruise speed of every car, m/s (default: the runtime's)")
     p.add_argument("--seed", type=int, default=0, help="world seed: parameters, noise, dropouts (default 0)")
+    p.add_argument("--track", default="testbed",
+                   help="the map: testbed, ring, or a track file (.toml, e.g. shared/tracks/oval_chicane.toml)")
     p.add_argument("--world-rate", type=float, default=200.0, help="physics rate, Hz (default 200)")
     p.add_argument("--time", choices=("lockstep", "real"), default="lockstep",
                    help="lockstep: the runtimes keep the world's emulated clock and the world waits for a car that "
@@ -64,6 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def options_from_args(args: argparse.Namespace) -> FleetOptions:
     """FleetOptions from parsed arguments (raises ValueError / FaultError with a clear message)."""
+    by_name(args.track)  # a bad name or track file: its one-line error before anything starts
     fault_list = F.load_scenario(args.faults, args.cars) if args.faults else []
     fault_list += [F.parse_spec(spec, args.cars) for spec in args.fault]
     controller = args.controller
@@ -76,7 +80,7 @@ def options_from_args(args: argparse.Namespace) -> FleetOptions:
         faults=tuple(fault_list), seed=args.seed, world_rate_hz=args.world_rate,
         time_mode=args.time, runtime_niceness=args.runtime_niceness, run_dir=args.run_dir,
         target_speed_mps=args.target_speed, startup_timeout_s=args.startup_timeout,
-        record=not args.no_record, spawn=args.command == "fleet", tls=args.tls,
+        record=not args.no_record, spawn=args.command == "fleet", tls=args.tls, track=args.track,
     )
 
 

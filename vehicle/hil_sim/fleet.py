@@ -40,7 +40,7 @@ import numpy as np
 
 from marlcc.shared import belief as belief_codec
 from marlcc.shared import sensors, topics
-from marlcc.shared.track import Track, testbed
+from marlcc.shared.track import Track, by_name
 from marlcc.vehicle import config as car_config
 from marlcc.vehicle.hil_sim import faults as F
 from marlcc.vehicle.hil_sim.devices import (
@@ -126,9 +126,11 @@ class FleetOptions:
     fleet_name: str = ""
     """Zenoh fleet name; empty picks a unique one (so runs never hear each other)."""
     spawn: bool = True
+    """Start the runtimes here; False (`marlcc-hil world`) waits for runtimes started by hand with the configs."""
     tls: bool = False
     """Zenoh over mutual TLS with access control (a CA and certificates made under run_dir/keys/tls/)."""
-    """Start the runtimes here; False (`marlcc-hil world`) waits for runtimes started by hand with the configs."""
+    track: str = "testbed"
+    """The map: a built-in name or a track file (`shared.track_file`); the world and every car's config use it."""
 
     def __post_init__(self) -> None:
         if self.cars < 1:
@@ -420,7 +422,7 @@ class Fleet:
     def __init__(self, options: FleetOptions, track: Track | None = None,
                  on_view: Callable[[Fleet, float], None] | None = None) -> None:
         self.options = options
-        self.track = track or testbed()
+        self.track = track or by_name(options.track)
         self.on_view = on_view
         self.run_dir = options.run_dir
         self.fleet_name = options.fleet_name or f"hil{os.getpid()}"
@@ -487,7 +489,7 @@ class Fleet:
         s0 = self.world.grid_s  # the starting grid, not the world's truth (each car sits a little off its mark)
         for car in range(opts.cars):
             data = car_config_dict(car, opts, float(s0[car]), ports, device_paths[car], self.fleet_name, self.run_dir,
-                                   self.track.name)
+                                   self.track.source or self.track.name)
             data["devices"]["motor"] = "/dev/null"  # placeholder for the schema check; replaced below
             data["security"] = {"key_file": str(key_files[car].resolve()), "roster": str(roster_file.resolve())}
             if opts.tls:

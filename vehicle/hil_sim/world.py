@@ -7,7 +7,7 @@ found geometrically: footprint edges (`shared.sensors.box_edges`) against the tr
 every other car's footprint. A car in contact stops where it is (the model has no contact dynamics);
 the event is counted. Ground truth of every step goes to a `TruthLog`; nothing here talks to a runtime.
 
-Cars start on a starting grid (`start_positions`, on the centreline): `grid_s` is what each car's config
+Cars start on a starting grid (`shared.track.start_grid`, on the centreline): `grid_s` is what each car's config
 is told; the world places every car at a random offset from its grid pose (up to `start_jitter_m` along and
 across the track, `start_jitter_rad` in heading), as a person putting toy cars on their marks would, so
 a car's start belief is never the world's truth.
@@ -22,7 +22,7 @@ import numpy as np
 
 from marlcc.shared import model, sensors
 from marlcc.shared.estimation import wall_segments
-from marlcc.shared.track import Track
+from marlcc.shared.track import Track, start_grid
 from marlcc.shared.xp import wrap_angle
 
 IMU_ACCEL_BIAS_STD_MPS2 = 0.02
@@ -84,19 +84,6 @@ class ImuReading:
     angles_rad: np.ndarray
     """[3] roll, pitch, yaw; yaw is relative to the heading at power-on and drifts with the gyro bias
     (a 6-axis part has no absolute heading)."""
-
-
-def start_positions(track: Track, cars: int, candidates: int = 200) -> np.ndarray:
-    """Evenly spaced along-track positions [cars], phased to keep every car farthest from the crossings."""
-    spacing = track.length_m / cars
-    conflicts = np.array([s for pair in track.conflict_points for s in pair])
-    phases = np.linspace(0.0, spacing, candidates, endpoint=False)
-    s = phases[:, None] + spacing * np.arange(cars)[None, :]
-    if conflicts.size == 0:
-        return s[0]
-    lap = track.length_m
-    dist = np.abs((s[:, :, None] - conflicts[None, None, :] + 0.5 * lap) % lap - 0.5 * lap)
-    return s[int(np.argmax(dist.min(axis=(1, 2))))]
 
 
 def segments_intersect(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -202,7 +189,7 @@ class World:
         self.params = model.randomize(config.params, self.rng, (n,), config.randomization)
         self.gyro_bias = self.rng.normal(0.0, config.gyro_bias_std_radps, size=(n, 3))
         self.accel_bias = self.rng.normal(0.0, config.accel_bias_std_mps2, size=(n, 3))
-        self.grid_s = start_positions(track, n)
+        self.grid_s = start_grid(track, n)
         """[N] along-track grid position of every car (on the centreline, heading along it): the cars' configs."""
         ds, dd = self.rng.uniform(-config.start_jitter_m, config.start_jitter_m, size=(2, n))
         dpsi = self.rng.uniform(-config.start_jitter_rad, config.start_jitter_rad, size=n)

@@ -4,6 +4,9 @@ seeds 0-9; a table of exit status, contacts, minimum gap, belief error and guard
     .venv/bin/python bench/fleet_soak.py [--seeds 0-9] [--controllers policy cacc] [--duration 60] \
         [--out out/soak] [--json out/bench/fleet_soak.json]
 
+`--track FILE` runs the fleet on another map (a track file: the shipped policy on a layout it was not
+trained on), e.g. `--track shared/tracks/oval_chicane.toml --controllers policy --seeds 0-4`.
+
 With `--fault SPEC` (repeatable) every run has those faults: a fault scenario judged over seeds, not one run,
 e.g. the CI fault fleet (CACC at the runtime's own speed):
 
@@ -37,6 +40,7 @@ def main() -> None:
                          "e.g. the CI one: --fault 4.motor=off@10-20 --fault 2.ultrasonic.front=off@30")
     ap.add_argument("--target-speed", default="0.9",
                     help="cruise speed, m/s (default 0.9), or 'runtime': the runtime's own (as the fleet tests)")
+    ap.add_argument("--track", default="testbed", help="map: testbed, ring or a track file (default testbed)")
     ap.add_argument("--out", type=Path, default=Path("out/soak"))
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
@@ -47,7 +51,7 @@ def main() -> None:
     for controller in args.controllers:
         for seed in seeds(args.seeds):
             row = fleet_runs.run(args.out / f"{controller}-{seed}", controller, seed, args.duration,
-                                 faults=tuple(args.fault), target_speed=speed)
+                                 faults=tuple(args.fault), target_speed=speed, track=args.track)
             rows.append(row)
             fleet_runs.write_json(rows, args.json, duration_s=args.duration)
             states = "; ".join(f"{c}: " + ", ".join(f"{k} x{n}" for k, n in s.items() if k != "ok")

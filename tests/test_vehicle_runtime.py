@@ -238,3 +238,35 @@ def test_pose_is_the_belief_in_the_track_frame_and_the_scene_draws_the_walls():
     walls, centre = scene["entities"][0]["lines"]
     assert walls["type"] == 2 and len(walls["points"]) == 2 * len(ring.walls)
     assert centre["type"] == 0 and centre["points"][0] == centre["points"][-1]  # a closed track's loop
+
+
+def test_peers_gate_waits_for_every_roster_car_or_the_timeout():
+    from marlcc.vehicle.health import peers_gate
+
+    assert peers_gate({1, 2}, {1}, 0.5, 10.0) == "starting"
+    assert peers_gate({1, 2}, {1, 2, 7}, 0.5, 10.0) == "ok"
+    assert peers_gate({1, 2}, set(), 10.0, 10.0) == "ok"  # waited long enough: drive on what it has
+    assert peers_gate(set(), set(), 0.0, 10.0) == "ok" and peers_gate({1}, set(), 0.0, 0.0) == "ok"
+
+
+def test_a_car_does_not_drive_before_its_peers_are_heard_or_the_wait_ends(tmp_path):
+    """Car 1 of the roster never runs: car 0 stays `starting` (zero speed) for peers.start_wait_s, then
+    drives without it."""
+    world = LoopbackWorld([0.5, 2.3], seed=9).start()
+    car = world.cars[0]
+    cfg = world.config(car, zenoh={"listen": ["tcp/127.0.0.1:27495"]}, record={"enabled": False},
+                       peers={"start_wait_s": 4.0})
+    running = Running(Runtime(cfg))
+    rt = running.runtime
+    try:
+        assert wait_for(lambda: car.commands, 5.0)
+        first = car.commands[0][0]
+        time.sleep(2.5)  # the devices' own start-up window (30 ticks, 1.5 s) is over by now
+        assert rt.last_command.state == "starting" and not rt._peers_ok
+        assert wait_for(lambda: any(speed > 0.05 for _, speed, _ in car.commands), 8.0), "never drove"
+        moving = next(t for t, speed, _ in car.commands if speed > 0.05)
+        assert moving - first >= 4.0 - 0.3  # held for the whole wait (world time)
+        assert rt._peers_ok
+    finally:
+        running.stop()
+        world.close()

@@ -151,6 +151,10 @@ class PeersSection:
     """Emulated probability of dropping a received message (0..1). 0 = off."""
     inject_seed: int = 0
     """Seed of the injected delay/loss draws."""
+    start_wait_s: float = 10.0
+    """At start-up the car does not drive (guard state `starting`, device `peers` in the status) until it has
+    accepted a belief from every other car of the roster, or for at most this long; then it drives on what it
+    has (its own ranges, the peers it hears). 0: do not wait (also when the roster names no other car)."""
 
 
 @dataclass
@@ -441,6 +445,7 @@ def validate(cfg: CarConfig) -> CarConfig:
     _require(p.inject_delay_s >= 0, "peers.inject_delay_s", "must be >= 0")
     _require(p.inject_delay_jitter_s >= 0, "peers.inject_delay_jitter_s", "must be >= 0")
     _require(0.0 <= p.inject_loss <= 1.0, "peers.inject_loss", "must be in [0, 1]")
+    _require(p.start_wait_s >= 0, "peers.start_wait_s", "must be >= 0 (0: do not wait)")
     _require(cfg.policy.controller in CONTROLLERS, "policy.controller",
              f"must be one of {', '.join(CONTROLLERS)}, got {cfg.policy.controller!r}")
     _require(cfg.policy.controller != "policy" or bool(cfg.policy.path), "policy.path",

@@ -129,3 +129,12 @@ class DeviceRate:
     @property
     def ok(self) -> bool:
         return self.state == "ok"
+
+
+def peers_gate(expected: set[int], heard: set[int], waited_s: float, wait_s: float) -> str:
+    """The start-up state of the `peers` input: "ok" once every expected car has been heard, or once the car has
+    waited `wait_s` (it then drives on what it has), "starting" before; "ok" at once when nothing is expected or
+    `wait_s` is 0. The caller latches "ok" (a peer lost later is the peer table's business, not a restart)."""
+    if not expected or wait_s <= 0 or expected <= heard or waited_s >= wait_s:
+        return "ok"
+    return "starting"

@@ -27,7 +27,7 @@ from marlcc.vehicle import log_schema
 from marlcc.vehicle.brain import CarBrain, Decision, Sample
 from marlcc.vehicle.config import CarConfig, ConfigError
 from marlcc.vehicle.drivers import imu, maestro, ultrasonic
-from marlcc.vehicle.health import DeviceRate, FrozenSignal, InputHealth
+from marlcc.vehicle.health import DeviceRate, FrozenSignal, InputHealth, peers_gate
 from marlcc.vehicle.keys import load_security
 from marlcc.vehicle.peers import LinkEmulator, PeerLink, PeerTable, transport_security
 from marlcc.vehicle.policy import OnnxPolicy
@@ -198,6 +198,8 @@ class Runtime:
         self.emulator = LinkEmulator(p.inject_delay_s, p.inject_delay_jitter_s, p.inject_loss, p.inject_seed)
         self.link: PeerLink | None = None
         self.health = InputHealth({"imu": cfg.safety.imu_stale_s, "ranges": cfg.safety.ranges_stale_s})
+        self._start_s: float | None = None
+        self._peers_ok = False
         self.rate = RateKeeper(cfg.loop.rate_hz, monotonic, self.wall, sleep)
         self.recorder: Recorder | None = None
         self._log_path = log_path
@@ -254,6 +256,7 @@ class Runtime:
         w.start()
         sample = self.devices.sample(t.now_s, self.health, self.cfg.safety.ranges_stale_s,
                                      moving=self.last_command.speed_mps > 0.05)
+        sample.device_health["peers"] = self.peers_state(t.now_s)
         w.lap("drivers")
         self.brain.estimate(t.dt_s, sample)
         w.lap("ukf")
@@ -271,6 +274,22 @@ class Runtime:
             self.notifier.ready()
         self.notifier.alive(t.now_s)
         return command
+
+    def peers_state(self, now_s: float) -> str:
+        """`health.peers_gate` over the roster's other cars and the ones the table has accepted, latched at ok."""
+        if self._peers_ok:
+            return "ok"
+        if self._start_s is None:
+            self._start_s = now_s
+        expected = set(self.security.roster.keys) - {self.cfg.car.id}
+        state = peers_gate(expected, set(self.table.peers), now_s - self._start_s, self.cfg.peers.start_wait_s)
+        if state == "ok":
+            self._peers_ok = True
+            missing = sorted(expected - set(self.table.peers))
+            if missing:
+                log.warning("peers: starting without cars %s (not heard within %.1f s)", missing,
+                            self.cfg.peers.start_wait_s)
+        return state
 
     def exchange(self, t: Tick) -> list[belief_codec.Belief]:
         """Publish own belief; validate what arrived; return the fresh peer beliefs (fused in decide)."""

@@ -38,14 +38,15 @@ def _encode_default(value: Any) -> Any:
 def dumps(record: Any) -> bytes:
     """Compact, standard JSON; numpy arrays as lists; a non-finite float as the string "NaN", "Infinity" or
     "-Infinity" (standard JSON has none: Foxglove and other readers would reject Python's bare tokens)."""
-    return _BARE.sub(rb'"\1"', json.dumps(record, separators=(",", ":"), default=_encode_default).encode())
+    data = json.dumps(record, separators=(",", ":"), default=_encode_default).encode()
+    return _BARE.sub(rb'"\1"', data) if b"NaN" in data or b"Infinity" in data else data
 
 
 def loads(data: bytes) -> Any:
     """`dumps`'s inverse: the strings "NaN", "Infinity", "-Infinity" in value places become floats again, so a
     replay sees exactly the floats that were logged (a string value that is exactly one of them reads as the
     float too: the car logs no such string)."""
-    return json.loads(_QUOTED.sub(rb"\1", data))
+    return json.loads(_QUOTED.sub(rb"\1", data) if b'NaN"' in data or b'Infinity"' in data else data)
 
 
 class Recorder:

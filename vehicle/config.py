@@ -152,9 +152,10 @@ class PeersSection:
     inject_seed: int = 0
     """Seed of the injected delay/loss draws."""
     start_wait_s: float = 10.0
-    """At start-up the car does not drive (guard state `starting`, device `peers` in the status) until it has
-    accepted a belief from every other car of the roster, or for at most this long; then it drives on what it
-    has (its own ranges, the peers it hears). 0: do not wait (also when the roster names no other car)."""
+    """At start-up the car does not drive (guard state `starting`; `peers: starting` in the logged sample's
+    device health) until it has accepted a belief from every other car of the roster, or for at most this
+    long; then it drives on what it has (its own ranges, the peers it hears). 0: do not wait (also when the
+    roster names no other car)."""
 
 
 @dataclass

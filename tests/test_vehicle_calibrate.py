@@ -2,7 +2,9 @@
 
 import math
 import os
+import select
 import threading
+import time
 
 import pytest
 
@@ -84,6 +86,8 @@ def test_calibrate_command_on_a_pty_maestro(tmp_path):
 
     def read():
         while not stop.is_set():
+            if not select.select([master], [], [], 0.05)[0]:
+                continue
             try:
                 data = os.read(master, 256)
             except OSError:
@@ -96,20 +100,25 @@ def test_calibrate_command_on_a_pty_maestro(tmp_path):
     example = load_config(os.path.join(os.path.dirname(cli.__file__), "car.example.toml"))
     write_config(example, config)
     said = []
+    def last_targets():
+        return {channel: target for channel, target in list(got)}  # the latest target of each channel
+
     try:
         rc = cli.calibrate(["--config", str(config), "--port", os.ttyname(slave)], ask=scripted(ANSWERS),
                            say=said.append)
+        deadline = time.monotonic() + 3.0  # let the reader drain the pty before it closes
+        while last_targets() != {0: 4 * 1490, 1: 4 * 1510} and time.monotonic() < deadline:
+            time.sleep(0.02)
     finally:
         stop.set()
+        reader.join(timeout=2.0)
         os.close(slave)
         os.close(master)
-        reader.join(timeout=2.0)
-    assert rc == 0 and said[-1] == f"wrote {config}"
+    assert not reader.is_alive() and rc == 0 and said[-1] == f"wrote {config}"
     new = load_config(config)
     assert new.calibration.steering.neutral_us == 1490 and new.calibration.throttle.neutral_us == 1510
     assert load_config(tmp_path / "car.toml.bak").calibration == example.calibration
-    last = {channel: target for channel, target in got}  # the latest target of each channel
-    assert last == {0: 4 * 1490, 1: 4 * 1510}
+    assert last_targets() == {0: 4 * 1490, 1: 4 * 1510}
     assert (1, 4 * 1610) in got  # the ESC probe pulse went out
 
 

@@ -43,6 +43,14 @@ class TrackArrays(NamedTuple):
     closed: bool
 
 
+def segment_end(x0: float, y0: float, heading0: float, seg: Segment) -> tuple[float, float, float]:
+    """World pose (x, y, heading) where `seg` ends when it starts at (x0, y0, heading0)."""
+    half = 0.5 * seg.curvature_per_m * seg.length_m
+    chord = seg.length_m * (math.sin(half) / half if abs(half) > 1e-12 else 1.0)
+    return (x0 + chord * math.cos(heading0 + half), y0 + chord * math.sin(heading0 + half),
+            heading0 + seg.curvature_per_m * seg.length_m)
+
+
 def _sinc(u: Any) -> Any:
     xp = ops_for(u)
     small = xp.abs(u) < 1e-6
@@ -105,11 +113,10 @@ class Track:
     def arrays(self) -> TrackArrays:
         s0, x0, y0, th0 = [0.0], [self.start_xy[0]], [self.start_xy[1]], [self.start_heading_rad]
         for seg in self.segments[:-1]:
-            half = 0.5 * seg.curvature_per_m * seg.length_m
-            chord = seg.length_m * (math.sin(half) / half if abs(half) > 1e-12 else 1.0)
-            x0.append(x0[-1] + chord * math.cos(th0[-1] + half))
-            y0.append(y0[-1] + chord * math.sin(th0[-1] + half))
-            th0.append(th0[-1] + seg.curvature_per_m * seg.length_m)
+            x, y, th = segment_end(x0[-1], y0[-1], th0[-1], seg)
+            x0.append(x)
+            y0.append(y)
+            th0.append(th)
             s0.append(s0[-1] + seg.length_m)
         s0_arr = np.array(s0)
         return TrackArrays(

@@ -26,7 +26,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from marlcc.shared.track import Segment, Track
+from marlcc.shared.track import Segment, Track, segment_end
 
 TRACKS_DIR = Path(__file__).resolve().parent / "tracks"
 """The shipped track files."""
@@ -67,12 +67,8 @@ def _segment(where: str, item: Any, half_width_m: float) -> Segment:
 
 def end_pose(track: Track) -> tuple[float, float, float]:
     """World (x, y, heading) where the last segment ends (the closure check of a closed track)."""
-    arrays, seg = track.arrays, track.segments[-1]
-    half = 0.5 * seg.curvature_per_m * seg.length_m
-    chord = seg.length_m * (math.sin(half) / half if abs(half) > 1e-12 else 1.0)
-    th0 = float(arrays.heading0[-1])
-    return (float(arrays.x0[-1]) + chord * math.cos(th0 + half), float(arrays.y0[-1]) + chord * math.sin(th0 + half),
-            th0 + seg.curvature_per_m * seg.length_m)
+    a = track.arrays
+    return segment_end(float(a.x0[-1]), float(a.y0[-1]), float(a.heading0[-1]), track.segments[-1])
 
 
 def parse_track(data: dict[str, Any], source: str = "<track>") -> Track:

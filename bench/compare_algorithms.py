@@ -61,6 +61,18 @@ def scenario_kwargs(items: list[str], scenario: str) -> dict[str, object]:
     return out
 
 
+def algo_args(items: list[str], algorithm: str) -> list[str]:
+    """`ALGO=FLAG` items -> the extra `marlcc-train train` flags of one algorithm (`marlcc=--upstream-credit=4`)."""
+    out = []
+    for item in items:
+        name, sep, flag = item.partition("=")
+        if not sep or not flag.startswith("--"):
+            raise SystemExit(f"--algo-arg expects ALGO=--FLAG[=VALUE], got {item!r}")
+        if name == algorithm:
+            out.append(flag)
+    return out
+
+
 def train_run(scenario: str, algorithm: str, seed: int, a: argparse.Namespace) -> pathlib.Path:
     kwargs = scenario_kwargs(a.env, scenario)
     args = ppo.Args(scenario=scenario, algorithm=algorithm, seed=seed, total_env_steps=a.budget,
@@ -74,7 +86,7 @@ def train_run(scenario: str, algorithm: str, seed: int, a: argparse.Namespace) -
             "--torch-threads", str(a.threads), "--no-tensorboard", "--quiet", "--eval-every", str(a.eval_every),
             "--eval-episodes", str(a.val_episodes), "--eval-seed", str(VALIDATION_SEED)]
     argv += [x for k, v in kwargs.items() for x in ("--env", f"{k}={json.dumps(v)}")]
-    argv += a.train_arg
+    argv += a.train_arg + algo_args(a.algo_arg, algorithm)
     cli.main(argv + (["--resume"] if ckpt.exists() else []))
     return run_dir
 
@@ -111,6 +123,12 @@ def main() -> None:
     p.add_argument("--train-arg", action="append", default=[], metavar="FLAG",
                    help="one more `marlcc-train train` argument for every run, e.g. --train-arg=--no-learn-lateral "
                         "(the shipped policy's setting); repeat for more")
+    p.add_argument("--algo-arg", action="append", default=[], metavar="ALGO=FLAG",
+                   help="one more `marlcc-train train` argument for one algorithm's runs, e.g. "
+                        "--algo-arg=marlcc=--upstream-credit=4 (the ring's MARL-CC); repeat for more")
+    p.add_argument("--policy", choices=("final", "best"), default="final",
+                   help="the checkpoint evaluated on the held-out episodes: the run's last actor, or the one its "
+                        "validation return selected (checkpoint_best.pt, as the shipped models are chosen)")
     p.add_argument("--runs-root", type=pathlib.Path, default=pathlib.Path("runs/compare"))
     p.add_argument("--json", type=pathlib.Path)
     p.add_argument("--png", type=pathlib.Path)
@@ -128,7 +146,8 @@ def main() -> None:
                 else:
                     run_dir = train_run(scenario, method, seed, a)
                     csvs.append(run_dir / "progress.csv")
-                    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+                    name = "checkpoint_best.pt" if a.policy == "best" else "checkpoint.pt"
+                    ckpt = torch.load(run_dir / name, weights_only=False)
                     policy = evaluate.actor_policy(ppo.actor_from_checkpoint(ckpt), env.action_scale)
                     reached = to_95(run_dir / "progress.csv")
                 agg = evaluate.aggregate(evaluate.run_episodes(env, policy, a.eval_episodes, 10_000 + seed))
@@ -148,7 +167,7 @@ def main() -> None:
         return "n/a" if s["mean"] is None else f"{s['mean']:.{digits}f} +- {s['std']:.{digits}f}"
 
     print(f"\n{a.budget:,} frames per run, seeds {a.seeds}, {a.eval_episodes} evaluation episodes per seed, "
-          f"env {' '.join(a.env)}, train args {' '.join(a.train_arg)}")
+          f"env {' '.join(a.env)}, train args {' '.join(a.train_arg)} {' '.join(a.algo_arg)}, {a.policy} policy")
     print(f"{'scenario':<9}{'method':<8}{'return':>22}{'frames to 95%':>24}{'episodes to 95%':>20}"
           f"{'collisions/ep':>18}{'spacing RMS m':>18}")
     for r in rows:
@@ -161,7 +180,7 @@ def main() -> None:
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps({"budget": a.budget, "seeds": a.seeds, "env": a.env, "envs": a.envs,
-                                      "train_args": a.train_arg,
+                                      "train_args": a.train_arg, "algo_args": a.algo_arg, "policy": a.policy,
                                       "steps": a.steps, "eval_episodes": a.eval_episodes,
                                       "validation": {"seed": VALIDATION_SEED, "episodes": a.val_episodes,
                                                      "cacc": references}, "rows": rows}, indent=2))

@@ -1,13 +1,13 @@
-"""Process and measurement models of the belief filter, shared by the car's UKF (filterpy, numpy)
-and the trainer's batched filter (torch): one definition of what a belief means.
+"""Process and measurement models of the belief filter (`shared.ukf`), run by the car (numpy) and the trainer
+(torch, batched): one definition of what a belief means.
 
 Belief state z = [s, d, e_psi, v, r] in the track frame of the car's path (shared.model).
 - Prediction: the shared vehicle model in the track frame, driven by the command last applied.
 - IMU: body acceleration at the reference point and yaw rate (`hx_imu`).
 - Ultrasonic: ranges to the lane walls ray-cast from the believed pose (`hx_ranges`).
 - The car ahead: the front gap predicted from the neighbour's own (age-compensated) belief (`hx_gap`).
-  The car's UKF uses it only to tell that its front beam sees that car (the beam is then left out: the own
-  pose comes from the own sensors); the trainer's filter still updates on it (a known difference).
+  The filter uses it only to tell that its front beam sees that car (the beam is then left out: the own
+  pose comes from the own sensors), on the car and in the trainer alike.
 """
 
 from __future__ import annotations
@@ -24,6 +24,9 @@ from marlcc.shared.xp import ops_for, wrap_angle
 
 HEADING_INDEX = 2
 """Index of the angle in z: residuals and means of it wrap."""
+AMBIGUOUS_RANGE_STD_M = 0.15
+"""A range beam whose predicted range spreads more than this over the sigma points is not used (it grazes an edge
+or an opening: `shared.ukf.update`'s max_spread), on the car and in the trainer."""
 
 
 @dataclass(frozen=True)
@@ -119,6 +122,31 @@ def age_inflation_var(age_s: Any, noise: NoiseModel = NOISE) -> Any:
 def age_inflation(age_s: float, noise: NoiseModel = NOISE) -> np.ndarray:
     """Covariance [5, 5] added to an age-compensated belief (`age_inflation_var` on the diagonal)."""
     return np.diag(age_inflation_var(np.float64(max(0.0, float(age_s))), noise))
+
+
+KNOWN_CARS = 4
+"""Known cars (the nearest, from their own beliefs) whose footprints join the walls in the range model."""
+_FAR_M = 1.0e4
+_NO_CAR = 1.0e18
+
+
+def known_car_segments(x: Any, y: Any, other_x: Any, other_y: Any, other_heading: Any, valid: Any, k: int,
+                       length_m: float, width_m: float) -> tuple[Any, Any, Any, Any]:
+    """Footprint edges [..., 4k] of the k known cars nearest to (x, y) [...], from the others' world poses
+    [..., M] where `valid` [..., M]; slots without a car are placed far away (no ray reaches them).
+
+    The range model sees these cars as it sees the walls: a side beam that hits a neighbour queued beside the
+    car is explained instead of pulling the belief (without them, stopped cars at the testbed's crossing lost
+    their pose: along-track error 38 cm RMS against 1.6 cm). The front beam on the car ahead is not used at all
+    (module docstring)."""
+    xp = ops_for(other_x)
+    dist = xp.where(valid, (other_x - x[..., None]) ** 2 + (other_y - y[..., None]) ** 2,
+                    xp.full_like(other_x, _NO_CAR))
+    d, idx = xp.smallest_k(dist, k)
+    far = d >= _NO_CAR
+    ox, oy, oh = (xp.where(far, xp.full_like(d, _FAR_M), xp.take(t, idx)) for t in (other_x, other_y, other_heading))
+    edges = sensors.box_edges(ox, oy, oh, length_m, width_m)
+    return tuple(e.reshape(*e.shape[:-2], -1) for e in edges)
 
 
 def wall_segments(walls: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -32,6 +32,23 @@ def _np_smallest_k(x: Any, k: int) -> tuple[Any, Any]:
     return np.take_along_axis(x, idx, axis=-1), idx
 
 
+def _np_cholesky_ok(m: Any) -> Any:
+    """Whether each matrix of m [..., n, n] has a Cholesky factor (is positive definite)."""
+    try:
+        np.linalg.cholesky(m)
+        return np.ones(m.shape[:-2], dtype=bool)
+    except np.linalg.LinAlgError:
+        flat = m.reshape(-1, *m.shape[-2:])
+        ok = np.empty(len(flat), dtype=bool)
+        for i, one in enumerate(flat):
+            try:
+                np.linalg.cholesky(one)
+                ok[i] = True
+            except np.linalg.LinAlgError:
+                ok[i] = False
+        return ok.reshape(m.shape[:-2])
+
+
 NUMPY = SimpleNamespace(
     name="numpy",
     sin=np.sin,
@@ -62,10 +79,23 @@ NUMPY = SimpleNamespace(
     take=_np_take,
     min_index=_np_min_index,
     smallest_k=_np_smallest_k,
+    isfinite=np.isfinite,
+    concat=lambda arrays, axis=-1: np.concatenate(arrays, axis=axis),
+    einsum=np.einsum,
+    cholesky=np.linalg.cholesky,
+    cholesky_ok=_np_cholesky_ok,
+    eigh=np.linalg.eigh,
+    inv=np.linalg.inv,
+    swap=lambda m: np.swapaxes(m, -1, -2),
+    like=lambda x, values: np.asarray(values, dtype=x.dtype),
+    eye_like=lambda x, n: np.eye(n, dtype=x.dtype),
+    count=lambda mask: np.sum(mask, axis=-1),
 )
 """Beyond numpy's names: `take(x, idx)` gathers along the last axis (idx of x's rank), `min_index(x)` is
 (min, argmin) over the last axis, `smallest_k(x, k)` the k smallest (ascending) and their indices,
-`to_float(mask)` a 0/1 float array."""
+`to_float(mask)` a 0/1 float array; linear algebra on the last two axes (`cholesky` lower, `cholesky_ok` a bool
+per matrix, `eigh`, `inv`, `swap` the transpose), `like(x, values)` an array of x's dtype (and device),
+`eye_like(x, n)`, `count(mask)` the True entries along the last axis (an integer array)."""
 
 _REGISTRY: list[tuple[type, SimpleNamespace]] = []
 

@@ -143,7 +143,8 @@ def test_lane_keeping_and_feedback_linearization_agree():
 
 
 def test_the_trainer_observation_for_a_fixed_seed_is_unchanged():
-    """Recorded before the builder and controllers moved to shared/ (tests/data, 40 steps of CACC, seed 3)."""
+    """Recorded when the trainer's filter became the shared UKF, the car's (tests/data, 40 steps of CACC, seed 3; before
+    that it held the observation builder and controllers to what they gave before they moved to shared/)."""
     torch.set_num_threads(1)
     ref = np.load(REFERENCE)
     for name in ("testbed", "intersection"):

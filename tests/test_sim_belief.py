@@ -41,10 +41,10 @@ def _nees(use_ranges: bool, q_scale: float = 1.0, exact: bool = True) -> float:
         kappa = routes.curvature(z[..., 0], route)
         u = torch.stack([torch.full_like(kappa, 0.8), kappa - 2.0 * z[..., 1] - 1.0 * z[..., 2]], -1)
         z = estimation.fx(z, DT, u, p, routes.arrays) + (q_chol @ torch.randn(RUNS, 1, 5, 1)).squeeze(-1)
-        b, _ = bf.predict(b, u, DT, p, routes, route, noise=NOISE if q_scale == 1.0 else
+        b = bf.predict(b, u, DT, p, routes, route, noise=NOISE if q_scale == 1.0 else
                           estimation.NoiseModel(process_std=tuple(q_scale * s for s in NOISE.process_std)))
         imu = estimation.hx_imu(z, u, p) + torch.randn(RUNS, 1, 3) * imu_var.sqrt()
-        b, _ = bf.update(b, imu, bf.imu_model(u, p), imu_var, torch.ones(RUNS, 1, 3, dtype=torch.bool), lap, False)
+        b, _ = bf.update(b, imu, bf.imu_model(u, p), imu_var, lap)
         if use_ranges and k % 2 == 0:
             clean = estimation.hx_ranges(z, routes.arrays, index.candidates(z[..., 0], route), mounts, 3)
             meas = clean + NOISE.range_std_m * torch.randn_like(clean)
@@ -53,7 +53,8 @@ def _nees(use_ranges: bool, q_scale: float = 1.0, exact: bool = True) -> float:
                 hx = bf.full_range_model(routes, route, cand, mounts, 3)
             else:
                 hx = bf.range_model(routes, route, *bf.associate(b.mean, routes, route, cand, mounts, 3), mounts, 3)
-            b, _ = bf.update(b, meas, hx, torch.full_like(meas, NOISE.range_std_m ** 2), clean < 4.49, lap, True)
+            b, _ = bf.update(b, meas, hx, torch.full_like(meas, NOISE.range_std_m ** 2), lap, valid=clean < 4.49,
+                             per_component_gate=True, max_spread=estimation.AMBIGUOUS_RANGE_STD_M)
         err = b.mean - z
         err[..., 0] = torch.remainder(err[..., 0] + lap / 2, lap) - lap / 2
         err[..., 2] = torch.remainder(err[..., 2] + np.pi, 2 * np.pi) - np.pi

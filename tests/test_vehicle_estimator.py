@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from marlcc.shared import estimation, sensors
+from marlcc.shared import estimation, sensors, ukf
 from marlcc.shared import track as tracks
 from marlcc.shared.model import TOY_CAR
 from marlcc.shared.track import Segment, Track
@@ -166,7 +166,8 @@ def test_heading_and_lap_wrap_in_residuals_and_means():
     a = np.array([lap - 0.01, 0.0, math.pi - 0.01, 0.0, 0.0])
     b = np.array([0.01, 0.0, -math.pi + 0.01, 0.0, 0.0])
     np.testing.assert_allclose(est.residual_x(b, a)[[0, 2]], [0.02, 0.02], atol=1e-12)
-    mean = est.mean_x(np.stack([a, b]), np.array([0.5, 0.5]))
+    w = ukf.SigmaWeights(1, 1.0, (0.5, 0.5), (0.5, 0.5))
+    mean = ukf.state_mean(np.stack([a, b]), w, est.lap_m)
     assert mean[0] == pytest.approx(0.0, abs=1e-9) or mean[0] == pytest.approx(lap, abs=1e-9)
     assert abs(abs(mean[2]) - math.pi) < 1e-9  # not 0, the naive mean
     # A belief that crosses the lap end keeps a small covariance (no 16 m spread from the wrap).
@@ -180,11 +181,11 @@ def test_an_ambiguous_beam_is_skipped_not_fused():
     # Sigma points disagree about what a beam sees (a wall for some, an opening for others): the reading
     # would drag the belief towards whichever half matches, and the wide spread would let anything pass.
     est = BeliefEstimator(P, tracks.testbed(), np.array([1.0, 0.0, 0.0, 0.8, 0.0]), np.eye(5) * 1e-3)
-    sigmas = est._sigma_points()
-    sharp = np.full(len(sigmas), 0.50) + 0.001 * np.arange(len(sigmas))
-    bimodal = np.where(np.arange(len(sigmas)) % 2 == 0, 0.6, 4.5)
+    k = len(ukf.sigma_points(est.x, est.P))
+    sharp = np.full(k, 0.50) + 0.001 * np.arange(k)
+    bimodal = np.where(np.arange(k) % 2 == 0, 0.6, 4.5)
     before = est.mean
-    res = est._update(np.array([0.5, 0.6]), np.stack([sharp, bimodal], axis=1), sigmas, np.full(2, 0.03**2),
+    res = est._update(np.array([0.5, 0.6]), lambda sigmas: np.stack([sharp, bimodal], axis=1), np.full(2, 0.03**2),
                       per_component_gate=True, max_spread=0.15)
     assert res.used == 1 and res.rejected == 1 and res.ambiguous == 1
     assert np.max(np.abs(est.residual_x(est.mean, before))) < 0.05

@@ -508,11 +508,11 @@ def test_relocalising_along_the_track_keeps_the_world_heading_of_a_car_that_stoo
     gyro kept (its error relative to the lane changes by the lane's turn over the offset, up to ~1 rad here)."""
     est = brain().estimator
     est.reset(np.array([belief_s, 0.02, 0.05, 0.0, 0.0]), np.diag([1e-2, 1e-4, 1e-3, 1e-4, 1e-4]))
-    heading_before = float(estimation.world_pose(est.ukf.x, est.arrays)[2])
+    heading_before = float(estimation.world_pose(est.x, est.arrays)[2])
     est.relocalise_along(offset, 0.05)
-    x, y, heading = (float(v) for v in estimation.world_pose(est.ukf.x, est.arrays))
+    x, y, heading = (float(v) for v in estimation.world_pose(est.x, est.arrays))
     assert math.isclose(math.remainder(heading - heading_before, 2 * math.pi), 0.0, abs_tol=1e-9)
-    assert est.ukf.x[0] == pytest.approx(wrap_s(est.arrays, belief_s + offset))
+    assert est.x[0] == pytest.approx(wrap_s(est.arrays, belief_s + offset))
 
 
 def test_a_beam_that_sees_through_the_walls_without_an_inconsistency_stays_implausible():

@@ -59,6 +59,17 @@ TORCH = SimpleNamespace(
     take=lambda x, idx: x.gather(-1, idx),
     min_index=lambda x: tuple(x.min(dim=-1)),
     smallest_k=lambda x, k: tuple(torch.topk(x, k, dim=-1, largest=False)),
+    isfinite=torch.isfinite,
+    concat=lambda arrays, axis=-1: torch.cat(list(arrays), dim=axis),
+    einsum=torch.einsum,
+    cholesky=lambda m: torch.linalg.cholesky_ex(m)[0],
+    cholesky_ok=lambda m: torch.linalg.cholesky_ex(m)[1] == 0,
+    eigh=torch.linalg.eigh,
+    inv=torch.linalg.inv,
+    swap=lambda m: m.transpose(-1, -2),
+    like=lambda x, values: torch.as_tensor(values, dtype=x.dtype, device=x.device),
+    eye_like=lambda x, n: torch.eye(n, dtype=x.dtype, device=x.device),
+    count=lambda mask: mask.sum(-1),
 )
 
 xp.register(torch.Tensor, TORCH)

@@ -207,6 +207,8 @@ class CarBrain:
         """The command of the latest motor write that went out (what the Maestro holds)."""
         self.prev_virtual = np.zeros(2)
         self.ahead: features.Ahead = features.NOTHING_AHEAD
+        self.neighbours: list[FusedNeighbour] = []
+        """The cars fused at the latest tick (`fuse`)."""
         self.conflict = features.next_conflict(c.start_s_m, [], self.track, cfg.cacc.zone_m)
         self.fallbacks = 0
         self.monitor = SafetyMonitor()
@@ -247,7 +249,7 @@ class CarBrain:
         ranges = {m: r for m, r in sample.ranges_new.items()
                   if self.usable(sample, m) and not (m == "front" and mon.front_implausible())}
         if ranges:
-            est.update_ranges(ranges, self._ahead_for_estimator(dt))
+            est.update_ranges(ranges, self._ahead_for_estimator(dt), self._known_cars(dt))
         if self._zero_speed(sample):
             est.update_zero_speed()
             if mon.suspect_from_m is not None:
@@ -404,6 +406,18 @@ class CarBrain:
         return (abs(sample.imu_gyro_z) < lim.quiet_gyro_radps
                 and max(abs(a) for a in sample.imu_accel_xy) < lim.quiet_accel_mps2)
 
+    def _known_cars(self, dt: float) -> np.ndarray:
+        """World (x, y, heading) [M, 3] of the cars fused last tick, carried along their lane by dt: the range
+        model's known cars (`BeliefEstimator.update_ranges`)."""
+        if not self.neighbours:
+            return np.zeros((0, 3))
+        z = np.stack([n.mean for n in self.neighbours])
+        s = z[:, 0] + z[:, 3] * dt
+        if self.lap_m is not None:
+            s = s % self.lap_m
+        x, y, centre = to_world(self.estimator.arrays, s, z[:, 1])
+        return np.stack([x, y, centre + z[:, 2]], axis=1)
+
     def _ahead_for_estimator(self, dt: float) -> float | None:
         """Along-track position of the believed car ahead at the end of this tick (None: none)."""
         a = self.ahead
@@ -425,6 +439,7 @@ class CarBrain:
         """Age-compensate the neighbours' beliefs; find the car ahead (gap fused with the front range) and
         the next conflict point with its partner."""
         neighbours = [fuse_neighbour(m, wall_s, self.lap_m) for m in peers if m.valid]
+        self.neighbours = neighbours
         est = self.estimator
         own = est.mean
         self.ahead = features.find_ahead(own, float(est.cov[0, 0]), neighbours, self.track, self.params,

@@ -25,11 +25,11 @@ import numpy as np
 import torch
 
 from marlcc.shared import controllers as shared_controllers
-from marlcc.shared import features
-from marlcc.shared.estimation import NOISE
+from marlcc.shared import estimation, features
+from marlcc.shared.estimation import AMBIGUOUS_RANGE_STD_M, NOISE
 from marlcc.shared.model import Randomization, randomize
 from marlcc.shared.observation import LAYOUT
-from marlcc.shared.sensors import ULTRASONIC_MAX_M, box_edges
+from marlcc.shared.sensors import ULTRASONIC_MAX_M
 from marlcc.trainer.env_api import Observation, StepResult
 from marlcc.trainer.scenarios import registry
 from marlcc.trainer.scenarios.base import Scenario
@@ -459,55 +459,48 @@ class FleetEnv:
         self._broadcast(now)
 
     def _filter(self, imu: torch.Tensor, range_due: bool, view: observe.View) -> None:
+        """The car's filter steps (`vehicle.brain`): predict, the IMU, then the ranges against the walls and the
+        known cars' footprints, the front beam left out where the believed car ahead is nearer than the wall it
+        would see (it measures that car: the own pose comes from the own sensors)."""
         st, sc = self.state, self.scenario
         lap = self.routes.lap_m
-        b, _ = bf.predict(bf.Belief(st.mean, st.cov), st.u, sc.dt_s, self.nominal, self.routes, st.route)
-        all_valid = torch.ones_like(imu, dtype=torch.bool)
-        b, _ = bf.update(b, imu, bf.imu_model(st.u, self.nominal), bf.imu_variance(NOISE, imu.device), all_valid,
-                         lap, gate=False)
+        b = bf.predict(bf.Belief(st.mean, st.cov), st.u, sc.dt_s, self.nominal, self.routes, st.route)
+        b, _ = bf.update(b, imu, bf.imu_model(st.u, self.nominal), bf.imu_variance(NOISE, imu.device), lap)
         if range_due:
             walls = self.wall_index.candidates(b.mean[..., 0], st.route)
+            rays = self.config.sensors.rays_per_beam
             segs = walls
             if self.config.sensors.near_cars > 0:
                 cars = self._known_car_edges(b.mean, st.route, view)
                 segs = tuple(torch.cat([w, c], dim=-1) for w, c in zip(walls, cars, strict=True))
-            rays = self.config.sensors.rays_per_beam
             if self.config.exact_range_model:
                 hx = bf.full_range_model(self.routes, st.route, segs, self.mounts, rays)
             else:
                 assoc, hit = self._associate(b.mean, self.routes, st.route, segs, self.mounts, rays)
                 hx = bf.range_model(self.routes, st.route, assoc, hit, self.mounts, rays, self._sigma_ranges)
-            valid = st.ranges < ULTRASONIC_MAX_M
-            rvar = torch.full_like(st.ranges, self.range_var)
-            b, used = bf.update(b, st.ranges, hx, rvar, valid, lap, gate=True)
             front_mount = (self.mounts[observe.FRONT],)
             wall_assoc, wall_hit = self._associate(b.mean, self.routes, st.route, walls, front_mount, rays)
             walls_only = bf.range_model(self.routes, st.route, wall_assoc, wall_hit, front_mount, rays)
             st.wall_front = walls_only(b.mean.unsqueeze(-2))[..., 0, 0]
             lane_s = self.routes.lane_s(b.mean[..., 0], st.route)
-            lead, present, centre = leaders(lane_s, self.routes.lane[st.route],
-                                            self.routes.lane_s(view.mean[..., 0], view.route),
-                                            self.routes.lane[view.route], view.valid, self.routes)
-            ahead_s = b.mean[..., 0] + centre
-            lead_var = view.var[..., 0].gather(-1, lead.unsqueeze(-1))
-            front = slice(observe.FRONT, observe.FRONT + 1)
-            gap_valid = valid[..., front] & ~used[..., front] & present.unsqueeze(-1)
-            b, _ = bf.update(b, st.ranges[..., front], bf.gap_model(ahead_s, sc.vehicle.length_m, lap),
-                             NOISE.gap_std_m ** 2 + lead_var, gap_valid, lap, gate=True)
+            _, present, centre = leaders(lane_s, self.routes.lane[st.route],
+                                         self.routes.lane_s(view.mean[..., 0], view.route),
+                                         self.routes.lane[view.route], view.valid, self.routes)
+            on_car = present & (centre - sc.vehicle.length_m < st.wall_front)
+            valid = torch.ones_like(st.ranges, dtype=torch.bool)
+            valid[..., observe.FRONT] = ~on_car
+            rvar = torch.full_like(st.ranges, self.range_var)
+            b, _ = bf.update(b, st.ranges, hx, rvar, lap, valid=valid, per_component_gate=True,
+                             max_spread=AMBIGUOUS_RANGE_STD_M)
         st.mean, st.cov = b.mean, b.cov
 
     def _known_car_edges(self, mean: torch.Tensor, route: torch.Tensor, view: observe.View):
-        """Footprint edges [E, N, 4K] of the K nearest cars known from messages (far away where none)."""
+        """Footprint edges [E, N, 4K] of the K nearest cars known from messages (`shared.estimation`)."""
         k = min(self.config.sensors.near_cars, self.num_agents - 1)
         x, y, _ = self.routes.pose(mean, route)
         ox, oy, oh = self.routes.pose(view.mean, view.route)
-        dist = torch.where(view.valid, (ox - x.unsqueeze(-1)) ** 2 + (oy - y.unsqueeze(-1)) ** 2,
-                           torch.full_like(ox, BIG_M))
-        d, idx = torch.topk(dist, k, dim=-1, largest=False)
-        far = d >= BIG_M
-        ox, oy, oh = (torch.where(far, torch.full_like(d, 1.0e4), t.gather(-1, idx)) for t in (ox, oy, oh))
-        edges = box_edges(ox, oy, oh, self.nominal.length_m, self.nominal.width_m)
-        return tuple(c.reshape(*c.shape[:-2], -1) for c in edges)
+        return estimation.known_car_segments(x, y, ox, oy, oh, view.valid, k, self.nominal.length_m,
+                                             self.nominal.width_m)
 
     def _dead_reckon(self, imu: torch.Tensor) -> None:
         """Without belief: speed integrated from the accelerometer, yaw rate from the gyro, offset from side ranges."""

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from marlcc.shared import sensors
-from marlcc.shared.estimation import hx_imu, wall_segments
+from marlcc.shared.estimation import KNOWN_CARS, hx_imu, wall_segments
 from marlcc.shared.model import VehicleParams
 from marlcc.shared.track import Track
 from marlcc.trainer.scenarios.base import Scenario
@@ -41,7 +41,7 @@ class SensorConfig:
     gyro_bias_radps: float = sensors.IMU_GYRO_BIAS_RADPS
     """1-sigma of the per-car turn-on gyro bias."""
     rays_per_beam: int = 3
-    near_cars: int = 4
+    near_cars: int = KNOWN_CARS
     """Other cars cast against (the nearest ones)."""
 
     def validate(self) -> None:

@@ -90,25 +90,33 @@ class Updated:
         return self.used.shape[-1] - ops_for(self.x).count(self.used)
 
 
+def _unit(x: Any, index: int) -> Any:
+    """The unit vector e_index of x's last axis, in x's array type."""
+    e = [0.0] * x.shape[-1]
+    e[index] = 1.0
+    return ops_for(x).like(x, e)
+
+
 def residual(a: Any, b: Any, lap_m: float | None) -> Any:
-    """a - b for belief states: e_psi wrapped, and s wrapped to (-lap/2, lap/2] on a closed lap."""
+    """a - b for belief states: e_psi wrapped, and s wrapped to [-lap/2, lap/2) on a closed lap."""
     xp = ops_for(a)
     d = a - b
-    ds = d[..., 0] if lap_m is None else d[..., 0] - lap_m * xp.floor(d[..., 0] / lap_m + 0.5)
-    parts = [ds] + [d[..., i] for i in range(1, d.shape[-1])]
-    parts[HEADING_INDEX] = wrap_angle(parts[HEADING_INDEX])
-    return xp.stack(parts, axis=-1)
+    heading = d[..., HEADING_INDEX:HEADING_INDEX + 1]
+    d = d + _unit(d, HEADING_INDEX) * (wrap_angle(heading) - heading)
+    if lap_m is not None:
+        d = d - _unit(d, 0) * (lap_m * xp.floor(d[..., 0:1] / lap_m + 0.5))
+    return d
 
 
 def add(x: Any, dx: Any, lap_m: float | None) -> Any:
     """x + dx for belief states, re-wrapped (s into [0, lap) on a closed lap, e_psi into [-pi, pi))."""
     xp = ops_for(x)
     y = x + dx
-    parts = [y[..., i] for i in range(y.shape[-1])]
+    heading = y[..., HEADING_INDEX:HEADING_INDEX + 1]
+    y = y + _unit(y, HEADING_INDEX) * (wrap_angle(heading) - heading)
     if lap_m is not None:
-        parts[0] = xp.remainder(parts[0], lap_m)
-    parts[HEADING_INDEX] = wrap_angle(parts[HEADING_INDEX])
-    return xp.stack(parts, axis=-1)
+        y = y - _unit(y, 0) * (lap_m * xp.floor(y[..., 0:1] / lap_m))
+    return y
 
 
 def sigma_points(x: Any, P: Any, w: SigmaWeights = WEIGHTS) -> Any:
@@ -126,8 +134,7 @@ def state_mean(points: Any, w: SigmaWeights, lap_m: float | None) -> Any:
     """Weighted mean of state sigma points [..., K, n] about the central one (circular components safe)."""
     xp = ops_for(points)
     centre = points[..., 0, :]
-    return add(centre, xp.einsum("k,...kj->...j", xp.like(points, w.wm), residual(points, centre[..., None, :], lap_m)),
-               lap_m)
+    return add(centre, xp.like(points, w.wm) @ residual(points, centre[..., None, :], lap_m), lap_m)
 
 
 def repair(P: Any) -> tuple[Any, Any]:
@@ -150,7 +157,7 @@ def predict(x: Any, P: Any, fx: Callable[[Any], Any], Q: Any, lap_m: float | Non
     out = fx(sigma_points(x, P, w))
     mean = state_mean(out, w, lap_m)
     dev = residual(out, mean[..., None, :], lap_m)
-    cov = xp.einsum("k,...ki,...kj->...ij", xp.like(x, w.wc), dev, dev) + Q
+    cov = xp.swap(dev * xp.like(x, w.wc)[:, None]) @ dev + Q
     P, repaired = repair(cov)
     return mean, P, repaired
 
@@ -165,12 +172,13 @@ def update(x: Any, P: Any, z: Any, hx: Callable[[Any], Any], r_var: Any, lap_m: 
     pts = sigma_points(x, P, w)
     zs = hx(pts)
     m = zs.shape[-1]
-    zp = xp.einsum("k,...km->...m", wm, zs)
+    zp = wm @ zs
     dz = zs - zp[..., None, :]
+    weighted = xp.swap(dz * wc[:, None])
     r_var = r_var + xp.zeros_like(zp)
     eye = xp.eye_like(x, m)
-    S = xp.einsum("k,...ki,...kj->...ij", wc, dz, dz) + r_var[..., None] * eye
-    s_diag = (S * eye).sum(-1)
+    S = weighted @ dz + r_var[..., None] * eye
+    s_diag = wc @ (dz * dz) + r_var
     y = z - zp
     keep = xp.isfinite(y)
     if valid is not None:
@@ -184,14 +192,14 @@ def update(x: Any, P: Any, z: Any, hx: Callable[[Any], Any], r_var: Any, lap_m: 
     both = keep[..., :, None] & keep[..., None, :]
     S_k = xp.where(both, S, eye + xp.zeros_like(S))
     S_inv = xp.inv(S_k)
-    nis = xp.einsum("...i,...ij,...j->...", y, S_inv, y)
+    nis = (y[..., None, :] @ S_inv @ y[..., :, None])[..., 0, 0]
     count = xp.count(keep)
     accepted = count > 0
     if joint_gate:
         limit = xp.like(x, CHI2_999)[xp.maximum(count, 1) - 1]
         accepted = accepted & (nis <= limit)
     dx = residual(pts, x[..., None, :], lap_m)
-    pxz = xp.einsum("k,...ki,...kj->...ij", wc, dx, dz)
+    pxz = xp.swap(dx * wc[:, None]) @ dz
     pxz = xp.where(keep[..., None, :], pxz, xp.zeros_like(pxz))
     gain = pxz @ S_inv
     x_new = add(x, (gain @ y[..., None])[..., 0], lap_m)

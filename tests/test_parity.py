@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 import torch
 
+from marlcc.shared import estimation, params, policy_meta
 from marlcc.shared import features as shared_features
-from marlcc.shared import params, policy_meta
 from marlcc.shared.estimation import NOISE
 from marlcc.shared.model import TOY_CAR
 from marlcc.shared.observation import LAYOUT
@@ -24,10 +24,12 @@ from marlcc.shared.params import ControlParams
 from marlcc.shared.sensors import MOUNT_NAMES
 from marlcc.trainer import export
 from marlcc.trainer.scenarios import registry
+from marlcc.trainer.sim import belief_filter as bf
 from marlcc.trainer.sim import controllers, core, observe
 from marlcc.trainer.sim.env import FleetEnv, SimConfig
 from marlcc.vehicle import control, features
 from marlcc.vehicle.config import CarConfig
+from marlcc.vehicle.estimator import BeliefEstimator
 from marlcc.vehicle.peers import FusedNeighbour
 from marlcc.vehicle.policy import OnnxPolicy, PolicyError
 
@@ -140,6 +142,56 @@ def test_lane_keeping_and_feedback_linearization_agree():
         assert control.lane_keeping(x["mean"][i], P, C) == pytest.approx(assist[i], abs=1e-6)
         np.testing.assert_allclose(control.to_command(x["nu_prev"][i], x["mean"][i], P, TRACK), u[i].numpy(),
                                    atol=1e-6)
+
+
+def test_the_trainer_filter_is_the_car_filter():
+    """The same commands and readings through the trainer's batched filter (route-local frame, float64) and
+    the car's `BeliefEstimator` give the same belief at every step (1e-6), known cars in the range model,
+    dropouts, an outlier beam and the lap end included."""
+    rng = np.random.default_rng(5)
+    lap = TRACK.length_m
+    routes = core.RouteMap(SC, torch.device("cpu"), F64)
+    route = torch.zeros(1, 1, dtype=torch.long)
+    walls = estimation.wall_segments(TRACK.walls)
+    z = np.array([lap - 0.6, 0.01, 0.02, 0.8, 0.0])
+    P0 = np.diag([1e-3, 1e-3, 1e-3, 1e-2, 1e-3])
+    car = BeliefEstimator(P, TRACK, z, P0)
+    b = bf.Belief(torch.tensor(z, dtype=F64)[None, None], torch.tensor(P0, dtype=F64)[None, None])
+    t = {"dtype": F64}
+    imu_var = torch.tensor([NOISE.imu_accel_std_mps2 ** 2] * 2 + [NOISE.imu_gyro_std_radps ** 2], **t)
+    used = 0
+    for k in range(40):
+        u = np.array([0.8, 0.4 * np.sin(0.2 * k)])
+        z = estimation.fx(z, 0.05, u, P, TRACK.arrays)
+        imu = estimation.hx_imu(z, u, P) + rng.normal(0.0, [0.05, 0.05, 0.005])
+        car.predict(0.05, u)
+        car.update_imu(imu[:2], imu[2], u)
+        ut = torch.tensor(u, **t)[None, None]
+        b = bf.predict(b, ut, 0.05, P, routes, route)
+        b, _ = bf.update(b, torch.tensor(imu, **t)[None, None], bf.imu_model(ut, P), imu_var, lap)
+        if k % 2 == 0:
+            # A known car beside the track ahead-left; its footprint joins the walls in both range models.
+            x, y, heading = (float(v) for v in estimation.world_pose(z, TRACK.arrays))
+            cars = np.array([[x + 0.3 * np.cos(heading) - 0.35 * np.sin(heading),
+                              y + 0.3 * np.sin(heading) + 0.35 * np.cos(heading), heading]])
+            segs = estimation.known_car_segments(np.asarray(x), np.asarray(y), cars[:, 0], cars[:, 1], cars[:, 2],
+                                                 np.ones(1, dtype=bool), 1, P.length_m, P.width_m)
+            all_segs = tuple(np.concatenate([w, c]) for w, c in zip(walls, segs, strict=True))
+            ranges = estimation.hx_ranges(z, TRACK.arrays, all_segs, rays_per_beam=3) + rng.normal(0.0, 0.01, 5)
+            ranges[rng.random(5) < 0.15] = np.nan
+            if k % 8 == 0:
+                ranges[3] = 0.1  # an unexpected obstacle in the left beam
+            car.update_ranges(dict(zip(MOUNT_NAMES, ranges, strict=True)), None, cars)
+            # One known car: the footprint both models add does not depend on whose belief picks it.
+            all_t = tuple(torch.tensor(v, **t)[None, None] for v in all_segs)
+            hx = bf.full_range_model(routes, route, all_t, tuple(car.mounts.values()), 3)
+            r_var = torch.full((5,), NOISE.range_std_m ** 2, **t)
+            b, out = bf.update(b, torch.tensor(ranges, **t)[None, None], hx, r_var, lap, per_component_gate=True,
+                               max_spread=estimation.AMBIGUOUS_RANGE_STD_M)
+            used += int(out.used.sum())
+        np.testing.assert_allclose(b.mean[0, 0].numpy(), car.mean, atol=1e-6, err_msg=f"step {k}")
+        np.testing.assert_allclose(b.cov[0, 0].numpy(), car.cov, atol=1e-6, err_msg=f"step {k}")
+    assert used > 40 and car.counters.ranges_rejected > 5 and car.mean[0] < 2.0  # it updated, gated, wrapped
 
 
 def test_the_trainer_observation_for_a_fixed_seed_is_unchanged():

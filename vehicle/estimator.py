@@ -18,6 +18,7 @@ front range is left out when the belief of the car ahead says it is that car the
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,8 +32,10 @@ from marlcc.shared.xp import wrap_angle
 
 ZERO_SPEED_STD = 0.01
 """1-sigma of the zero-speed pseudo-measurement (m/s for the speed, rad/s for the yaw rate)."""
-WALLS_REUSE_M = 0.15
-WALLS_REUSE_RAD = 0.05
+WALLS_MARGIN_M = 0.1
+"""Distance beyond the sigma points' reach at which walls stay in the range model (`walls_seen`)."""
+WALLS_SLACK_M = 0.3
+"""Extra reach of a cached wall set, so that it serves the poses of the next ticks."""
 
 
 @dataclass
@@ -62,6 +65,32 @@ class EstimatorCounters:
     pd_repairs: int = 0
     zero_speed_updates: int = 0
     relocalisations: int = 0
+
+
+def _point_segment_distance(px, py, x1, y1, x2, y2):
+    """Distance from points (px, py) to segments (x1, y1)-(x2, y2), broadcast."""
+    dx, dy = x2 - x1, y2 - y1
+    ax, ay = px - x1, py - y1
+    t = np.clip((ax * dx + ay * dy) / np.maximum(dx * dx + dy * dy, 1e-12), 0.0, 1.0)
+    return np.hypot(ax - t * dx, ay - t * dy)
+
+
+def _segments_distance(a: tuple, b: tuple) -> np.ndarray:
+    """Distance between segments a = (x1, y1, x2, y2) [M, 1] and b [1, R]: 0 where they cross, else the
+    nearest endpoint-to-segment distance. [M, R]"""
+    ax1, ay1, ax2, ay2 = a
+    bx1, by1, bx2, by2 = b
+
+    def cross(ox, oy, px, py, qx, qy):
+        return (px - ox) * (qy - oy) - (py - oy) * (qx - ox)
+
+    crossing = ((cross(bx1, by1, bx2, by2, ax1, ay1) * cross(bx1, by1, bx2, by2, ax2, ay2) <= 0.0)
+                & (cross(ax1, ay1, ax2, ay2, bx1, by1) * cross(ax1, ay1, ax2, ay2, bx2, by2) <= 0.0))
+    d = np.minimum(np.minimum(_point_segment_distance(ax1, ay1, bx1, by1, bx2, by2),
+                              _point_segment_distance(ax2, ay2, bx1, by1, bx2, by2)),
+                   np.minimum(_point_segment_distance(bx1, by1, ax1, ay1, ax2, ay2),
+                              _point_segment_distance(bx2, by2, ax1, ay1, ax2, ay2)))
+    return np.where(crossing, 0.0, d)
 
 
 class BeliefEstimator:
@@ -214,36 +243,43 @@ class BeliefEstimator:
         self.counters.imu_rejected += int(result.used == 0)
         return result
 
-    def walls_seen(self, z: np.ndarray, margin_m: float = 0.5):
-        """The wall segments near where the beams of every mount from pose z hit (the ray cast's cost is
-        linear in them).
-
-        Sigma points lie within about one std of the mean, so their rays hit these segments or their
-        neighbours; `margin_m` keeps the neighbours. The set is reused while the pose stays within
-        WALLS_REUSE_M / WALLS_REUSE_RAD of the pose it was found at (hit points move less than the margin).
-        """
+    def walls_seen(self, z: np.ndarray, margin_m: float = WALLS_MARGIN_M):
+        """The wall segments within margin_m of a ray of any mount from pose z, over the sensor's whole reach
+        (the ray cast's cost is linear in them). A sigma point's ray runs within |its offset in position| +
+        reach x |its offset in heading| of the mean's (`expected_ranges` sets margin_m from that), so it hits
+        these walls and no others. The set is reused while a pose asks no more than it covers: the pose moved by
+        less than the slack (WALLS_SLACK_M) it was built with. (Until 2026-12-20 a wall was kept when its
+        midpoint lay within 0.5 m of where the mean's rays hit: long straight walls and walls a sigma point's
+        ray reaches past an edge were left out, and the expected ranges of 2 in 3 random testbed poses were
+        wrong, by up to 4.2 m.)"""
         if self._walls_cache is not None:
-            z_at, walls = self._walls_cache
+            z_at, built_m, walls = self._walls_cache
             d = self.residual_x(z, z_at)
-            if abs(d[0]) < WALLS_REUSE_M and abs(d[1]) < WALLS_REUSE_M and abs(d[2]) < WALLS_REUSE_RAD:
+            moved = math.hypot(d[0], d[1]) + sensors.ULTRASONIC_MAX_M * abs(d[2])
+            if moved + margin_m <= built_m:
                 return walls
+        built_m = margin_m + WALLS_SLACK_M
         x, y, heading = estimation.world_pose(z, self.arrays)
         ox, oy, ang = sensors.beam_origins(x, y, heading, tuple(self.mounts.values()))
-        dist = sensors.cast_ranges(ox, oy, ang, self.walls, self.rays_per_beam)
-        hit = dist < sensors.ULTRASONIC_MAX_M
-        hx, hy = (ox + dist * np.cos(ang))[hit], (oy + dist * np.sin(ang))[hit]
+        rays = (ang[:, None] + np.asarray(sensors.ray_offsets(self.rays_per_beam))[None, :]).ravel()
+        ox, oy = np.repeat(ox, self.rays_per_beam), np.repeat(oy, self.rays_per_beam)
+        reach = sensors.ULTRASONIC_MAX_M
+        ray_segments = (ox[None, :], oy[None, :], (ox + reach * np.cos(rays))[None, :],
+                        (oy + reach * np.sin(rays))[None, :])
         x1, y1, x2, y2 = self.walls
-        mx, my = 0.5 * (x1 + x2), 0.5 * (y1 + y2)
-        near = np.any(np.hypot(mx[:, None] - hx, my[:, None] - hy) < margin_m, axis=1) if hx.size else mx < -np.inf
-        walls = (x1[near], y1[near], x2[near], y2[near])
-        self._walls_cache = (np.array(z, dtype=np.float64), walls)
+        near = _segments_distance((x1[:, None], y1[:, None], x2[:, None], y2[:, None]), ray_segments).min(axis=1)
+        keep = near < built_m
+        walls = (x1[keep], y1[keep], x2[keep], y2[keep])
+        self._walls_cache = (np.array(z, dtype=np.float64), built_m, walls)
         return walls
 
     def expected_ranges(self, z: np.ndarray, names: list[str], cars: tuple | None = None) -> np.ndarray:
         """hx_ranges of sigma points z [N, 5] (the central one first) against the walls its beams see, and the
         footprint segments `cars` (`shared.estimation.known_car_segments`) if given."""
         mounts = tuple(self.mounts[n] for n in names)
-        walls = self.walls_seen(z[0])
+        d = self.residual_x(z, z[0])
+        margin = WALLS_MARGIN_M + float(np.max(np.hypot(d[:, 0], d[:, 1]) + sensors.ULTRASONIC_MAX_M * np.abs(d[:, 2])))
+        walls = self.walls_seen(z[0], margin)
         if cars is not None:
             walls = tuple(np.concatenate([w, c]) for w, c in zip(walls, cars, strict=True))
         if walls[0].size == 0:

@@ -6,8 +6,10 @@
 Each (scenario, algorithm, seed) is trained with `marlcc-train train` (its defaults, the scenario as it
 ships unless `--env` says otherwise) into `<runs-root>/<name>/` (a finished run is reused, an unfinished
 one resumed), with a deterministic evaluation every `--eval-every` iterations on validation episodes
-(seed 500); the final actor is then evaluated on `--eval-episodes` episodes at seed 10000 + seed,
-distinct from training and validation. CACC is evaluated only, on the same episodes.
+(seed 500); the final actor (`--policy best`: the validation-selected one) is then evaluated on
+`--eval-episodes` episodes at seed 10000 + seed, distinct from training and validation (kept in the run's
+folder and reused while the checkpoint is unchanged). `--algo-arg ALGO=FLAG` gives one algorithm's runs a
+flag more (the ring's MARL-CC: `--algo-arg=marlcc=--upstream-credit=4`). CACC is evaluated only, on the same episodes.
 Columns: final evaluation return, frames and training episodes to 95 % of the run's improvement (the
 first validation point reaching initial + 0.95 (best - initial)), collisions per episode, spacing-error
 RMS; mean +- std over seeds. The PNG shows the validation return against frames (mean and 95 % band
@@ -147,10 +149,17 @@ def main() -> None:
                     run_dir = train_run(scenario, method, seed, a)
                     csvs.append(run_dir / "progress.csv")
                     name = "checkpoint_best.pt" if a.policy == "best" else "checkpoint.pt"
-                    ckpt = torch.load(run_dir / name, weights_only=False)
-                    policy = evaluate.actor_policy(ppo.actor_from_checkpoint(ckpt), env.action_scale)
                     reached = to_95(run_dir / "progress.csv")
-                agg = evaluate.aggregate(evaluate.run_episodes(env, policy, a.eval_episodes, 10_000 + seed))
+                    cached = run_dir / f"heldout_{a.policy}_{10_000 + seed}_{a.eval_episodes}x{a.eval_envs}.json"
+                    if cached.exists() and cached.stat().st_mtime >= (run_dir / name).stat().st_mtime:
+                        agg = json.loads(cached.read_text())  # this checkpoint, these episodes: evaluated before
+                    else:
+                        ckpt = torch.load(run_dir / name, weights_only=False)
+                        policy = evaluate.actor_policy(ppo.actor_from_checkpoint(ckpt), env.action_scale)
+                        agg = evaluate.aggregate(evaluate.run_episodes(env, policy, a.eval_episodes, 10_000 + seed))
+                        cached.write_text(json.dumps(agg))
+                if method == "cacc":
+                    agg = evaluate.aggregate(evaluate.run_episodes(env, policy, a.eval_episodes, 10_000 + seed))
                 per_seed.append({"seed": seed, "return": agg["return"]["mean"],
                                  "collisions_per_episode": agg["collisions"]["mean"],
                                  "spacing_error_rms_m": (agg.get("spacing_error_rms_m") or {}).get("mean"),

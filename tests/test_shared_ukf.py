@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from marlcc.shared import estimation, features, ukf
+from marlcc.shared import estimation, features, sensors, ukf
 from marlcc.shared import track as tracks
 from marlcc.shared.model import TOY_CAR
 
@@ -193,3 +193,19 @@ def test_torch_batched_equals_numpy_per_car():
         np.testing.assert_allclose(out_t.x[i].numpy(), out.x, atol=1e-9)
         np.testing.assert_allclose(out_t.P[i].numpy(), out.P, atol=1e-9)
         assert out_t.used[i].tolist() == out.used.tolist()
+
+
+def test_known_car_segments_are_the_nearest_valid_cars_footprints():
+    ox = np.array([5.0, 1.0, 2.0, 0.5])
+    oy = np.zeros(4)
+    oh = np.zeros(4)
+    valid = np.array([True, True, True, False])  # the nearest car is not known
+    x1, y1, x2, y2 = estimation.known_car_segments(np.asarray(0.0), np.asarray(0.0), ox, oy, oh, valid, 2, 0.4, 0.2)
+    assert x1.shape == (8,)
+    centres = sorted({round(float(c), 3) for c in 0.5 * (x1 + x2)})
+    assert centres == [0.8, 1.0, 1.2, 1.8, 2.0, 2.2]  # the boxes of the cars at 1 and 2 m, not 0.5 or 5
+    far = estimation.known_car_segments(np.asarray(0.0), np.asarray(0.0), ox, oy, oh, np.zeros(4, bool), 2, 0.4, 0.2)
+    assert np.all(np.abs(far[0]) > 1e3)  # no known car: the slots lie where no ray reaches
+    # A ray along x from the origin sees the nearer known car's rear face, 0.8 m away.
+    d = sensors.cast_ranges(np.zeros(1), np.zeros(1), np.zeros(1), (x1, y1, x2, y2), 1)
+    assert d[0] == pytest.approx(0.8)

@@ -114,3 +114,16 @@ def test_topic_table_keys_round_trip():
     with pytest.raises(ValueError):
         topics.BELIEF.key("a/b", 1)
     assert set(topics.TOPICS) == {"belief", "status"}
+
+
+def test_the_status_message_is_versioned_and_typed():
+    from marlcc.shared import status
+
+    good = {"version": status.VERSION, "car_id": 2, "wall_s": 12.5, "tick": 40, "loop": {"lag_s": 0.001},
+            "guard": {"state": "ok", "counts": {"ok": 40}}, "peers": {"accepted": 3, "drops": {}, "heard": []}}
+    assert status.problem(good) is None
+    assert "version" in status.problem({**good, "version": status.VERSION + 1})
+    assert "version" in status.problem({k: v for k, v in good.items() if k != "version"})
+    assert status.problem({**good, "tick": True}) == "tick: True"
+    assert status.problem({**good, "guard": {"state": "ok", "counts": {"ok": 1.5}}}).startswith("guard.counts")
+    assert status.problem([1, 2]).startswith("not a JSON object")

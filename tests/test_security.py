@@ -13,6 +13,7 @@ import zenoh
 from test_vehicle_runtime import wait_for
 
 from marlcc.shared import belief, topics
+from marlcc.shared import status as shared_status
 from marlcc.vehicle import keys, safety
 from marlcc.vehicle.config import ConfigError, from_dict
 from marlcc.vehicle.peers import (
@@ -419,8 +420,10 @@ def test_the_fleet_monitor_verifies_beliefs_and_statuses_counts_for_itself_and_s
         for seq in range(1, genuine + 1):
             now = time.time()
             good_status = status_signer(0).sign_status(
-                b'{"car_id": 0, "wall_s": %.3f, "loop": {"lag_s": 0.001, "missed_deadlines": 0}, '
-                b'"peers": {"accepted": %d, "drops": {"stale": 1}, "heard": []}}' % (now, seq))
+                b'{"version": %d, "car_id": 0, "wall_s": %.3f, "loop": {"lag_s": 0.001, "missed_deadlines": 0}, '
+                b'"peers": {"accepted": %d, "drops": {"stale": 1}, "heard": []}}' % (shared_status.VERSION, now, seq))
+            other_version = status_signer(0).sign_status(
+                b'{"version": %d, "car_id": 0, "wall_s": %.3f}' % (shared_status.VERSION + 1, now + 0.001))
             puts = [(key(0), signed(message(car_id=0, seq=seq, stamp=now)))]
             puts += [(key(0), signed(message(car_id=0, seq=10**9 + seq, stamp=now), key_of=1)),  # hijack, bad signature
                      (key(0), belief.encode(message(car_id=0, seq=2 * 10**9, stamp=now))),  # unsigned
@@ -431,6 +434,7 @@ def test_the_fleet_monitor_verifies_beliefs_and_statuses_counts_for_itself_and_s
                          b'{"car_id": 1, "wall_s": %.3f, "loop": {"lag_s": "x"}, "peers": {"heard": [1]}}' % now)),
                      (topics.STATUS.key(FLEET, 0), good_status),
                      (topics.STATUS.key(FLEET, 0), good_status),  # replayed: not later than the last one
+                     (topics.STATUS.key(FLEET, 0), other_version),  # signed, fresh, a version it does not know
                      (topics.STATUS.key(FLEET, 0), b'{"car_id": 0, "wall_s": %.3f}' % now),  # unsigned
                      (topics.STATUS.key(FLEET, 0),  # signed by car 1
                       status_signer(1).sign_status(b'{"car_id": 0, "wall_s": %.3f}' % now)),
@@ -438,7 +442,7 @@ def test_the_fleet_monitor_verifies_beliefs_and_statuses_counts_for_itself_and_s
             for k, payload in puts:
                 peer.put(k, payload, congestion_control=zenoh.CongestionControl.BLOCK)
             time.sleep(0.01)
-        assert wait_for(lambda: len(fleet.monitor.beliefs) >= 4 * genuine and len(fleet.monitor.status) >= 7 * genuine,
+        assert wait_for(lambda: len(fleet.monitor.beliefs) >= 4 * genuine and len(fleet.monitor.status) >= 8 * genuine,
                         5.0)
         fleet._take_messages(time.monotonic())
         counts = fleet.monitor_counts()
@@ -448,8 +452,9 @@ def test_the_fleet_monitor_verifies_beliefs_and_statuses_counts_for_itself_and_s
     r0, r1 = fleet.records
     assert len(r0.beliefs) == genuine and r1.beliefs == [] and max(b[4] for b in r0.beliefs) == genuine
     assert message_counts(r0)["sent"] == genuine  # its own count, not a sequence span of 2e9
-    # per round: car 0: 2 beliefs + 3 statuses (replayed, unsigned, car 1's key); car 1: 1 belief + 3 statuses
-    assert r0.bad_messages == 5 * genuine and r1.bad_messages == 4 * genuine
+    # per round: car 0: 2 beliefs + 4 statuses (replayed, other version, unsigned, car 1's key); car 1: 1 belief
+    # + 3 statuses
+    assert r0.bad_messages == 6 * genuine and r1.bad_messages == 4 * genuine
     assert r1.status == {} and r1.status_count == 0
     assert r0.status_count == genuine and r0.status["peers"]["accepted"] == genuine
     assert counts == {"accepted": genuine, "errors": {}, "drops": {

@@ -23,6 +23,7 @@ import numpy as np
 
 from marlcc.shared import belief as belief_codec
 from marlcc.shared import sensors
+from marlcc.shared import status as shared_status
 from marlcc.vehicle import log_schema
 from marlcc.vehicle.brain import CarBrain, Decision, Sample
 from marlcc.vehicle.config import CarConfig, ConfigError
@@ -357,7 +358,7 @@ class Runtime:
     def status(self, t: Tick) -> dict[str, Any]:
         est = self.brain.estimator
         return {
-            "car_id": self.cfg.car.id, "wall_s": t.wall_s, "tick": t.index,
+            "version": shared_status.VERSION, "car_id": self.cfg.car.id, "wall_s": t.wall_s, "tick": t.index,
             "controller": self.cfg.policy.controller,
             "loop": {"rate_hz": self.cfg.loop.rate_hz, "lag_s": self.rate.lag_s, "max_lag_s": self.rate.max_lag_s,
                      "missed_deadlines": self.rate.missed_deadlines},

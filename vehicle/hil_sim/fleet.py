@@ -40,6 +40,7 @@ import numpy as np
 
 from marlcc.shared import belief as belief_codec
 from marlcc.shared import sensors, topics
+from marlcc.shared import status as shared_status
 from marlcc.shared.track import Track, by_name
 from marlcc.vehicle import config as car_config
 from marlcc.vehicle.hil_sim import faults as F
@@ -260,37 +261,8 @@ def _own_cpu_s() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def _number(v: Any) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def _counts(v: Any) -> bool:
-    return isinstance(v, dict) and all(isinstance(k, str) and isinstance(n, int) for k, n in v.items())
-
-
-STATUS_FIELDS: dict[str, Callable[[Any], bool]] = {
-    "loop.lag_s": _number, "loop.max_lag_s": _number, "loop.missed_deadlines": lambda v: isinstance(v, int),
-    "peers.accepted": lambda v: isinstance(v, int), "peers.drops": _counts, "guard.counts": _counts,
-    "guard.state": lambda v: isinstance(v, str),
-    "peers.heard": lambda v: isinstance(v, list) and all(isinstance(h, dict) for h in v),
-}
-"""The status fields the launcher computes with (live view, report) and the type each must have if present."""
-
-
 STATUS_FRESH_S = 5.0
 """A status whose wall_s is further than this from the launcher's clock is refused (stale, replayed, forged)."""
-
-
-def status_problem(status: dict) -> str | None:
-    """Why a car's status JSON cannot be used (a field the launcher computes with has the wrong type), or None.
-    (Checked after the signature: a buggy car must not end the run either.)"""
-    for key, ok in STATUS_FIELDS.items():
-        value: Any = status
-        for part in key.split("."):
-            value = value.get(part) if isinstance(value, dict) else None
-        if value is not None and not ok(value):
-            return f"{key}: {value!r:.40}"
-    return None
 
 
 class Monitor:
@@ -563,8 +535,9 @@ class Fleet:
         except (UnicodeDecodeError, json.JSONDecodeError):
             status = None
         wall = status.get("wall_s") if isinstance(status, dict) else None
-        if (not isinstance(status, dict) or status_problem(status) is not None or status.get("car_id") != car
-                or not _number(wall) or wall <= rec.last_status_wall_s or abs(self.wall() - wall) > STATUS_FRESH_S):
+        if (shared_status.problem(status) is not None or status.get("car_id") != car
+                or not shared_status.is_number(wall) or wall <= rec.last_status_wall_s
+                or abs(self.wall() - wall) > STATUS_FRESH_S):
             rec.bad_messages += 1
             return
         rec.status, rec.last_status_wall_s = status, wall

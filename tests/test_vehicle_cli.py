@@ -104,6 +104,34 @@ def test_sigterm_sends_neutral_closes_the_log_exits_0_and_the_log_replays_exactl
     assert report["guard_state_mismatches"] == 0 and report["first_difference_tick"] is None
     res = cli("replay", str(log), "--json", str(tmp_path / "replay.json"))
     assert res.returncode == 0 and json.loads((tmp_path / "replay.json").read_text())["ticks"] == report["ticks"]
+    res = cli("report", str(log), "--json", str(tmp_path / "report.json"))
+    assert res.returncode == 0, res.stderr
+    summary = json.loads((tmp_path / "report.json").read_text())["cars"][str(cfg.car.id)]
+    assert summary["ticks"] == report["ticks"] and sum(summary["guard_counts"].values()) == report["ticks"]
+    assert summary["events"] == ["stop"] and summary["controller"] == cfg.policy.controller
+
+
+def test_report_scores_a_logged_belief_against_the_truth():
+    from marlcc.shared.track import testbed
+    from marlcc.vehicle.log_report import belief_against_truth, car_summary
+
+    track = testbed()
+    s = np.linspace(1.0, 5.0, 50)
+    x, y, heading = track.to_world(s, np.zeros_like(s))
+    wall = 1000.0 + 0.05 * np.arange(50)
+    trace = {"wall_t": wall, "x": np.stack([x, y, heading, np.full(50, 0.8), np.zeros(50)], -1)[:, None, :]}
+    cov = (np.eye(5) * 0.03 ** 2).tolist()
+    ticks = [{"now_s": 0.05 * k, "wall_s": float(wall[k]), "lag_s": 0.0, "missed_deadlines": 0,
+              "command": {"state": "ok" if k < 40 else "min_gap", "speed_mps": 0.8, "steering_rad": 0.0},
+              "belief": {"mean": [float(s[k]) + 0.03, 0.04, 0.0, 0.8, 0.0], "cov": cov}, "stages_s": {"ukf": 0.001}}
+             for k in range(50)]
+    log = {"config": {"config": {"car": {"id": 0, "track": "testbed"}}}, "ticks": ticks, "events": []}
+    scored = belief_against_truth(log, trace, 0, track)
+    assert scored["samples"] == 50 and scored["position_error_rms_m"] == pytest.approx(0.05, abs=1e-3)
+    assert scored["nees_mean"] == pytest.approx((0.03 ** 2 + 0.04 ** 2) / 0.03 ** 2, rel=1e-2)
+    summary = car_summary(log)
+    assert summary["guard_counts"] == {"ok": 40, "min_gap": 10} and summary["first_s"] == {"min_gap": 2.0}
+    assert summary["tick_compute_ms"]["median"] == pytest.approx(1.0)
 
 
 def test_replay_reports_a_changed_controller(tmp_path, monkeypatch):

@@ -4,6 +4,7 @@
     marlcc-vehicle --config car.toml --check         validate config, open the devices, load the model, exit
     marlcc-vehicle probe /dev/ttyUSB0 --device imu   print live parsed readings of one device
     marlcc-vehicle replay logs/car3-....mcap         re-run estimator and controller on a log, report differences
+    marlcc-vehicle report logs/*.mcap [--trace RUN/trace.npz]   what each car did, from its log (and the truth)
     marlcc-vehicle keys --out car3.key --id 3        create a car's signing key, print its roster line
     marlcc-vehicle install-service --id 3 --config /home/pi/car.toml --user pi
                                                      write the systemd unit that runs this car at boot
@@ -25,6 +26,7 @@ COMMANDS = {
     "run": "run the car's control loop (the default: `marlcc-vehicle --id 3 [--config car.toml]`)",
     "probe": "print live parsed readings of one serial device (bench work on a real car)",
     "replay": "re-run estimator and controller on a recorded log and report differences",
+    "report": "summarise the cars' logs: guard states, deadlines, tick compute, belief (against a HIL trace)",
     "keys": "create a car's Ed25519 signing key file and print its public key as a roster line",
     "install-service": "write the systemd unit (Type=notify, watchdog, restart on failure) that runs this car",
     "calibrate": "walk through steering centre and end stops, ESC neutral and forward gain; write them to the config",
@@ -39,8 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
         "in a UKF, exchanges beliefs with peers over Zenoh, runs the ONNX policy and drives the motor "
         "controller through feedback linearization and a safety guard.",
         epilog="commands:\n" + "\n".join(f"  {k:<16} {v}" for k, v in COMMANDS.items())
-        + "\n\n`marlcc-vehicle probe --help`, `replay --help`, `keys --help`, `install-service --help` and "
-        "`calibrate --help` give their options.",
+        + "\n\n`marlcc-vehicle probe --help`, `replay --help`, `report --help`, `keys --help`, "
+        "`install-service --help` and `calibrate --help` give their options.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("command", nargs="?", choices=["run"], default="run", help="run (default)")
@@ -68,6 +70,14 @@ def replay_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="marlcc-vehicle replay", description=COMMANDS["replay"])
     p.add_argument("log")
     p.add_argument("--policy", default=None, help="model to use instead of the recorded policy.path")
+    p.add_argument("--json", default=None, help="write the report as JSON here")
+    return p
+
+
+def report_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="marlcc-vehicle report", description=COMMANDS["report"])
+    p.add_argument("logs", nargs="+", help="MCAP logs, one per car (e.g. RUN_DIR/logs/*.mcap of a HIL fleet run)")
+    p.add_argument("--trace", default=None, help="the HIL world's truth (RUN_DIR/trace.npz): score the beliefs")
     p.add_argument("--json", default=None, help="write the report as JSON here")
     return p
 
@@ -359,6 +369,21 @@ def install_service(argv: list[str]) -> int:
     return 0
 
 
+def report(argv: list[str]) -> int:
+    args = report_parser().parse_args(argv)
+    from marlcc.vehicle.log_report import fleet_report, format_report, write_json
+
+    missing = [p for p in args.logs + ([args.trace] if args.trace else []) if not Path(p).is_file()]
+    if missing:
+        print(f"marlcc-vehicle report: no such file: {missing[0]}", file=sys.stderr)
+        return 2
+    result = fleet_report(args.logs, args.trace)
+    print(format_report(result))
+    if args.json:
+        write_json(result, args.json)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
@@ -366,6 +391,8 @@ def main(argv: list[str] | None = None) -> int:
         return probe(argv[1:])
     if argv and argv[0] == "replay":
         return replay(argv[1:])
+    if argv and argv[0] == "report":
+        return report(argv[1:])
     if argv and argv[0] == "keys":
         return keys(argv[1:])
     if argv and argv[0] == "install-service":

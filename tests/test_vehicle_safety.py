@@ -413,6 +413,38 @@ def test_a_gyro_offset_makes_the_estimator_inconsistent_within_about_a_second():
     assert ticks <= 25, ticks
 
 
+def drive_a_chicane(gyro_offset_radps: float, seconds: float = 8.0) -> int:
+    """A car at 0.9 m/s told to reverse its curvature every second (+-1.5 1/m: the policy's commands through the
+    oval's chicane reach 1.1-1.9 1/m); its yaw rate follows the command through a yaw lag 30 % slower than the
+    nominal tau_yaw_s (the HIL world draws it within +-30 %), the gyro reads it (noise 5 mrad/s) plus an offset.
+    Returns the first tick its estimator was judged inconsistent (-1: never)."""
+    b = brain()
+    v, kappa = 0.9, 1.5
+    truth = np.array([0.3, 0.0, 0.0, v, 0.0])
+    b.estimator.reset(truth.copy(), np.diag([1e-4, 1e-4, 1e-4, 1e-4, 1e-4]))
+    rng = np.random.default_rng(2)
+    r = 0.0
+    for tick in range(int(seconds / 0.05)):
+        b.applied = np.array([v, kappa if (tick // 20) % 2 == 0 else -kappa])
+        r = v * b.applied[1] + (r - v * b.applied[1]) * np.exp(-0.05 / (1.3 * TOY_CAR.tau_yaw_s))
+        b.estimate(0.05, Sample(imu_accel_xy=[-TOY_CAR.ref_offset_m * r * r, v * r],
+                                imu_gyro_z=r + gyro_offset_radps + rng.normal(0.0, 0.005),
+                                imu_age_s=0.01, ranges_age_s=0.05, device_health=dict(ALL_OK)))
+        if not b.guard_inputs(Sample(device_health=dict(ALL_OK))).estimator_consistent:
+            return tick
+    return -1
+
+
+def test_a_curvature_reversal_is_not_a_gyro_bias_but_an_offset_through_it_is():
+    """The yaw-rate check compared the gyro with v * kappa of the command: through a reversal the car's yaw lags
+    the command and the 1-s mean residual passes 0.15 rad/s (here 0.20, as in a fleet log). On the oval's
+    chicane cars that drove as told were judged inconsistent and relocalised (beliefs 0.3-0.9 m off). The
+    check now runs the command through the model's yaw lag."""
+    assert drive_a_chicane(0.0) == -1
+    first = drive_a_chicane(0.3)
+    assert 0 <= first <= 25, first
+
+
 def start_from_standstill(motor_works: bool, seconds: float = 4.0) -> tuple[CarBrain, int]:
     """A car standing on the straight is told to go: the command ramps to 0.6 m/s at 1 m/s^2 (as the guard
     ramps it). The IMU (turn-on bias 0.02 m/s^2, noise 0.05) reads the acceleration of the true car: a first

@@ -136,6 +136,8 @@ class SafetyMonitor:
     """Check -> ticks it failed while the estimator was judged inconsistent (accel, gyro, accel_bias, yaw_bias,
     speed_unbacked, imu_gated): which of the IMU checks stops a car."""
     yaw_residuals: deque = field(default_factory=lambda: deque(maxlen=YAW_RESIDUAL_TICKS))
+    yaw_model_radps: float = 0.0
+    """The yaw rate the applied commands give through the model's yaw lag (`_yaw_biased`), open loop."""
     """IMU yaw rate minus the kinematic yaw rate of the applied command (v * kappa), the last second of ticks."""
     accel_residuals: deque = field(default_factory=lambda: deque(maxlen=YAW_RESIDUAL_TICKS))
     """IMU along-track acceleration minus the one the belief and the command predict, the last second of ticks."""
@@ -230,7 +232,7 @@ class CarBrain:
         if not sample.actuator_ok:
             est.inflate_speed(lim.actuator_speed_std_mps**2 * dt)
         if sample.imu_accel_xy is not None and sample.imu_gyro_z is not None:
-            checks = (self._imu_mismatch(sample), self._yaw_biased(sample) and "yaw_bias",
+            checks = (self._imu_mismatch(sample), self._yaw_biased(sample, dt) and "yaw_bias",
                       self._speed_unbacked(sample, dt, v_before) and "speed_unbacked")  # each keeps its window
             result = est.update_imu(np.asarray(sample.imu_accel_xy), sample.imu_gyro_z, self.applied)
             reasons = [r for r in (*checks, result.used == 0 and "imu_gated") if r]
@@ -379,12 +381,20 @@ class CarBrain:
         margin = self.cfg.safety.imu_speed_mismatch_mps
         return v - integrated > margin and float(self.applied[0]) >= v - 0.5 * margin
 
-    def _yaw_biased(self, sample: Sample) -> bool:
-        """Over the last second the IMU's yaw rate differs on average from the kinematic yaw rate v * kappa of
-        the applied command by more than safety.imu_yaw_bias_radps: a gyro offset (or a car that does not
-        steer as told). The UKF's yaw-rate state follows the gyro, so a tick-by-tick check misses an offset."""
+    def _yaw_biased(self, sample: Sample, dt: float) -> bool:
+        """Over the last second the IMU's yaw rate differs on average from the yaw rate the applied command
+        gives by more than safety.imu_yaw_bias_radps: a gyro offset (or a car that does not steer as told).
+        The command's yaw rate is the model's (`shared.estimation`): v * kappa through the first-order yaw lag
+        tau_yaw_s, run open loop from the commands alone (the UKF's yaw-rate state follows the gyro, so a check
+        against it misses an offset). Without the lag (v * kappa itself, until 2026-12-20) a fast steering
+        reversal read as a bias: on the oval's chicane (commands up to 1.1-1.9 1/m at 0.9 m/s) the 1-s mean
+        residual of cars that drove as told reached 0.20 rad/s (0.10 with the lag), the cars judged their
+        estimators inconsistent, relocalised, and their beliefs ran 0.3-0.9 m off (oval seeds 2 and 3)."""
         mon, lim = self.monitor, self.cfg.safety
-        mon.yaw_residuals.append(sample.imu_gyro_z - float(self.estimator.mean[3]) * float(self.applied[1]))
+        target = float(self.estimator.mean[3]) * float(self.applied[1])
+        keep = math.exp(-dt / self.params.tau_yaw_s) if dt > 0.0 else 1.0
+        mon.yaw_model_radps = target + (mon.yaw_model_radps - target) * keep
+        mon.yaw_residuals.append(sample.imu_gyro_z - mon.yaw_model_radps)
         return (len(mon.yaw_residuals) == YAW_RESIDUAL_TICKS
                 and abs(sum(mon.yaw_residuals)) > lim.imu_yaw_bias_radps * YAW_RESIDUAL_TICKS)
 

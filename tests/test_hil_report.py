@@ -63,8 +63,13 @@ def test_report_figures(result, tmp_path):
     table = summary_table(r)
     assert "| collisions (wall / car)" in table and "0 (0 / 0)" in table
     write_report(r, tmp_path / "r.json")
+    assert (tmp_path / "r.json").stat().st_size > 1000
+
+
+def test_report_plot(result, tmp_path):
+    pytest.importorskip("matplotlib")  # `--plot` needs it; the car's own install has none
     write_plot(result, tmp_path / "p.png")
-    assert (tmp_path / "r.json").stat().st_size > 1000 and (tmp_path / "p.png").stat().st_size > 10_000
+    assert (tmp_path / "p.png").stat().st_size > 10_000
 
 
 def test_beliefs_stamped_on_another_clock_are_not_scored(result):

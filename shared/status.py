@@ -16,7 +16,8 @@ VERSION = 1
 """Version of the status message's typed fields."""
 
 
-def _number(v: Any) -> bool:
+def is_number(v: Any) -> bool:
+    """A finite int or float (not a bool): what the status's numeric fields hold."""
     return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
 
 
@@ -29,8 +30,8 @@ def _counts(v: Any) -> bool:
 
 
 FIELDS: dict[str, Callable[[Any], bool]] = {
-    "car_id": _integer, "wall_s": _number, "tick": _integer,
-    "loop.lag_s": _number, "loop.max_lag_s": _number, "loop.missed_deadlines": _integer,
+    "car_id": _integer, "wall_s": is_number, "tick": _integer,
+    "loop.lag_s": is_number, "loop.max_lag_s": is_number, "loop.missed_deadlines": _integer,
     "peers.accepted": _integer, "peers.drops": _counts, "guard.counts": _counts,
     "guard.state": lambda v: isinstance(v, str),
     "peers.heard": lambda v: isinstance(v, list) and all(isinstance(h, dict) for h in v),
@@ -51,8 +52,3 @@ def problem(status: Any) -> str | None:
         if value is not None and not ok(value):
             return f"{key}: {value!r:.40}"
     return None
-
-
-def is_number(v: Any) -> bool:
-    """A finite int or float (not a bool): what the status's numeric fields hold."""
-    return _number(v)

@@ -136,9 +136,9 @@ class SafetyMonitor:
     """Check -> ticks it failed while the estimator was judged inconsistent (accel, gyro, accel_bias, yaw_bias,
     speed_unbacked, imu_gated): which of the IMU checks stops a car."""
     yaw_residuals: deque = field(default_factory=lambda: deque(maxlen=YAW_RESIDUAL_TICKS))
+    """IMU yaw rate minus the applied commands' yaw rate (`yaw_model_radps`), the last second of ticks."""
     yaw_model_radps: float = 0.0
     """The yaw rate the applied commands give through the model's yaw lag (`_yaw_biased`), open loop."""
-    """IMU yaw rate minus the kinematic yaw rate of the applied command (v * kappa), the last second of ticks."""
     accel_residuals: deque = field(default_factory=lambda: deque(maxlen=YAW_RESIDUAL_TICKS))
     """IMU along-track acceleration minus the one the belief and the command predict, the last second of ticks."""
     speed_window: deque = field(default_factory=lambda: deque(maxlen=SPEED_WINDOW_TICKS))

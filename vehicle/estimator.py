@@ -156,9 +156,6 @@ class BeliefEstimator:
         self.x, self.P = x, P
         self.counters.pd_repairs += int(repaired)
 
-    def _repair(self) -> None:
-        self._set(self.x, *ukf.repair(self.P))
-
     # ------------------------------------------------------------------ steps
     def predict(self, dt: float, u: np.ndarray) -> None:
         """Advance by dt under the command applied over it (zero-order hold)."""

@@ -96,23 +96,25 @@ def beam_origins(x: Any, y: Any, heading: Any, mounts: tuple[Mount, ...] = MOUNT
     return ox, oy, ang
 
 
-def ray_offsets(rays_per_beam: int) -> list[float]:
+def ray_offsets(rays_per_beam: int, half_angle_rad: float = ULTRASONIC_BEAM_HALF_ANGLE_RAD) -> list[float]:
     """Angular offsets of the rays a beam is cast as: evenly across its cone, edges included."""
     if rays_per_beam == 1:
         return [0.0]
-    return [ULTRASONIC_BEAM_HALF_ANGLE_RAD * (2.0 * i / (rays_per_beam - 1) - 1.0) for i in range(rays_per_beam)]
+    return [half_angle_rad * (2.0 * i / (rays_per_beam - 1) - 1.0) for i in range(rays_per_beam)]
 
 
-def cast_ranges(ox: Any, oy: Any, angle: Any, segments: tuple[Any, Any, Any, Any], rays_per_beam: int = 3) -> Any:
+def cast_ranges(ox: Any, oy: Any, angle: Any, segments: tuple[Any, Any, Any, Any], rays_per_beam: int = 3,
+                half_angle_rad: float = ULTRASONIC_BEAM_HALF_ANGLE_RAD) -> Any:
     """Nearest hit of each beam [..., B] against segments (x1, y1, x2, y2), each of shape [..., M] or [M].
 
-    A beam is `rays_per_beam` rays across its cone; it reads the nearest. Misses read ULTRASONIC_MAX_M,
-    and anything beyond the sensor's range as well; nothing reads closer than ULTRASONIC_MIN_M.
+    A beam is `rays_per_beam` rays across its cone (half-width `half_angle_rad`); it reads the nearest. Misses
+    read ULTRASONIC_MAX_M, and anything beyond the sensor's range as well; nothing reads closer than
+    ULTRASONIC_MIN_M.
     """
     xp = ops_for(ox)
     x1, y1, x2, y2 = (seg[..., None, :] for seg in segments)  # [..., 1, M] against beams [..., B, 1]
     best = None
-    for off in ray_offsets(rays_per_beam):
+    for off in ray_offsets(rays_per_beam, half_angle_rad):
         a = angle + off
         dist = ray_segment_distance(ox[..., None], oy[..., None], xp.cos(a)[..., None], xp.sin(a)[..., None],
                                     x1, y1, x2, y2, ULTRASONIC_MAX_M)

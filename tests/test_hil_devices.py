@@ -133,7 +133,7 @@ def test_imu_packets_at_100_hz_with_gravity(world):
         kinds = [p.kind for p in packets]
         assert kinds.count(imu_wire.TYPE_ACCEL) == kinds.count(imu_wire.TYPE_GYRO) == 100
         az = np.mean([p.values[2] for p in packets if p.kind == imu_wire.TYPE_ACCEL])
-        assert az == pytest.approx(9.81, abs=0.1)
+        assert az == pytest.approx(9.81 * world.imu_scale[1, 0, 2], abs=0.1)  # the part's scale error
     finally:
         os.close(fd)
         emu.port.close()

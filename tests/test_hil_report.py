@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from marlcc.shared import track as tracks
-from marlcc.vehicle.hil_sim.fleet import CarRecord, FleetOptions, FleetResult, ProcStats
+from marlcc.vehicle.hil_sim.fleet import CarRecord, FleetOptions, FleetResult
+from marlcc.vehicle.hil_sim.processes import ProcStats
 from marlcc.vehicle.hil_sim.report import build_report, summary_table, write_plot, write_report
 from marlcc.vehicle.hil_sim.world import World, WorldConfig
 

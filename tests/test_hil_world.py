@@ -15,9 +15,7 @@ TRACK = tracks.testbed()
 
 
 def quiet_world(cars: int = 5, **kw) -> World:
-    cfg = WorldConfig(cars=cars, range_noise_m=0.0, range_dropout=0.0, accel_noise_mps2=0.0, gyro_noise_radps=0.0,
-                      gyro_bias_std_radps=0.0, accel_bias_std_mps2=0.0, **kw)
-    return World(TRACK, cfg)
+    return World(TRACK, WorldConfig.ideal(cars=cars, **kw))
 
 
 def test_start_grid_even_and_clear_of_the_crossing():
@@ -181,3 +179,54 @@ def test_imu_matches_the_estimators_measurement_model():
     r = w.imu(0)
     assert r.accel_mps2[:2] == pytest.approx(expect[:2], abs=1e-9)
     assert r.gyro_radps[2] == pytest.approx(expect[2], abs=1e-9)
+
+
+def test_the_default_worlds_sensors_are_not_the_estimators_model():
+    """Each car's range finders sit off their nominal mounts and see through a wider beam: noise-free, its
+    ranges differ from hx_ranges (a mismatch the filter must live with), and equal a cast through the car's
+    real mounts with the world's beam."""
+    from marlcc.shared import estimation
+
+    w = World(TRACK, WorldConfig(cars=1, seed=5, range_noise_m=0.0, range_dropout=0.0, range_latency_s=0.0))
+    assert np.abs(w.mount_error[..., :2]).max() > 0.0 and np.abs(w.mount_error[..., 2]).max() > 0.0
+    walls = estimation.wall_segments(TRACK.walls)
+    diffs = []
+    for s in np.arange(0.0, TRACK.length_m, 0.25):
+        x, y, h = TRACK.to_world(np.array([s]), np.array([0.0]))
+        w.x[0] = [x[0], y[0], h[0], 0.0, 0.0]
+        got = w.ranges(0)
+        ox, oy, ang = sensors.beam_origins(x, y, h, w.mounts(0))
+        assert np.allclose(got, sensors.cast_ranges(ox[0], oy[0], ang[0], walls, w.config.beam_rays,
+                                                    w.config.beam_half_angle_rad), atol=1e-9)
+        model_ranges = estimation.hx_ranges(np.array([[s, 0.0, 0.0, 0.0, 0.0]]), TRACK.arrays, walls, rays_per_beam=3)
+        diffs.append(np.abs(got - model_ranges[0]))
+    diffs = np.array(diffs)
+    assert diffs.max() > 0.01  # a real mismatch somewhere on the lap ...
+    assert np.median(diffs) < 0.02  # ... of the size a glued bracket gives, not a different car
+
+
+def test_a_range_describes_the_world_its_latency_ago():
+    w = quiet_world(cars=1, range_latency_s=0.05)
+    x, y, h = TRACK.to_world(np.array([0.2]), np.array([0.0]))
+    w.x[0] = [x[0], y[0], h[0], 1.0, 0.0]
+    w.set_command(0, 1.0, 0.0)
+    poses = []
+    for _ in range(40):
+        w.step(0.005)
+        poses.append(w.x[0].copy())
+    then = quiet_world(cars=1)
+    then.x[0] = poses[-1 - 10]  # 0.05 s at 200 Hz
+    assert np.allclose(w.ranges(0), then.ranges(0), atol=1e-9)
+    now = quiet_world(cars=1)
+    now.x[0] = poses[-1]
+    assert not np.allclose(w.ranges(0)[0], now.ranges(0)[0], atol=1e-3)  # the front beam sees the car move
+
+
+def test_a_misaligned_imu_reads_a_forward_acceleration_partly_sideways():
+    w = quiet_world(cars=1, imu_misalignment_std_rad=0.05, seed=2)
+    w.x_dot[0, 3] = 2.0  # straight-line acceleration, no turn
+    r = w.imu(0)
+    angle = w.imu_misalignment[0]
+    assert r.accel_mps2[0] == pytest.approx(2.0 * math.cos(angle), abs=1e-9)
+    assert r.accel_mps2[1] == pytest.approx(-2.0 * math.sin(angle), abs=1e-9)
+    assert abs(angle) > 1e-3

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from marlcc.trainer import evaluate, shapley
-from marlcc.trainer.algos import ppo
+from marlcc.trainer.algos import imitation, ppo
 from marlcc.trainer.env_api import Observation, StepResult
 
 
@@ -513,10 +513,10 @@ def test_imitation_pretraining_copies_the_controller():
                       pretrain_controller="cacc", pretrain_steps=40, pretrain_rounds=2, pretrain_epochs=100,
                       env_kwargs={"human_fraction": 0.0, "horizon_s": 5.0})
     learner = ppo.Learner(args)
-    obs, targets, _ = learner._drive_and_label(drive_with_actor=False)
+    obs, targets, _ = imitation.drive_and_label(learner, drive_with_actor=False)
     with torch.no_grad():
         before = ((learner.agent.actor.mean(obs) - targets) ** 2).mean().item()
-    stats = learner.pretrain()
+    stats = imitation.pretrain(learner)
     with torch.no_grad():
         after = ((learner.agent.actor.mean(obs) - targets) ** 2).mean().item()
     assert learner.pretrained and stats["imitation_samples"] == 2 * 40 * 4 * 5  # rounds, steps, envs, cars
@@ -537,7 +537,7 @@ def test_bc_regularized_ppo_pulls_the_actor_towards_the_controller():
         learner = ppo.Learner(args)
         for _ in range(6):
             learner.iterate()
-        obs, targets, _ = learner._drive_and_label(drive_with_actor=False)
+        obs, targets, _ = imitation.drive_and_label(learner, drive_with_actor=False)
         with torch.no_grad():
             return ((learner.agent.actor.mean(obs) - targets) ** 2).sum(-1).mean().item()
 

@@ -408,7 +408,8 @@ def status_signer(car_id: int) -> keys.Signer:
 
 
 def test_the_fleet_monitor_verifies_beliefs_and_statuses_counts_for_itself_and_survives_garbage(tmp_path):
-    from marlcc.vehicle.hil_sim.fleet import Fleet, FleetOptions, Monitor
+    from marlcc.vehicle.hil_sim.fleet import Fleet, FleetOptions
+    from marlcc.vehicle.hil_sim.monitor import Monitor
     from marlcc.vehicle.hil_sim.report import message_counts
 
     fleet = Fleet(FleetOptions(cars=2, fleet_name=FLEET, run_dir=tmp_path))

@@ -15,7 +15,8 @@ from marlcc.shared import policy_meta
 from marlcc.shared.observation import LAYOUT
 from marlcc.vehicle.config import load_config, write_config
 from marlcc.vehicle.drivers import ultrasonic
-from marlcc.vehicle.hil_sim.loopback import LoopbackWorld, PtyDevice
+from marlcc.vehicle.hil_sim.devices import PtyPort
+from marlcc.vehicle.hil_sim.loopback import LoopbackWorld
 from marlcc.vehicle.replay import replay_log
 
 pytestmark = pytest.mark.timeout(120)
@@ -181,7 +182,7 @@ def test_a_policy_for_another_layout_is_refused_at_start(tmp_path, rng):
 
 
 def test_probe_prints_parsed_readings(tmp_path):
-    dev = PtyDevice()
+    dev = PtyPort("probe")
     try:
         proc = subprocess.Popen([sys.executable, "-m", "marlcc.vehicle.cli", "probe", dev.path, "--device",
                                  "ultrasonic", "--seconds", "2.5"], stdout=subprocess.PIPE, text=True)

@@ -6,7 +6,7 @@ import time
 import pytest
 
 from marlcc.vehicle.drivers import imu, maestro, ultrasonic
-from marlcc.vehicle.hil_sim.loopback import PtyDevice
+from marlcc.vehicle.hil_sim.devices import PtyPort
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -20,7 +20,7 @@ def wait_items(port, count: int, timeout_s: float = 3.0) -> list:
 
 
 def test_ultrasonic_port_parses_split_frames_and_counts_bad_checksums():
-    dev = PtyDevice()
+    dev = PtyPort("test")
     port = ultrasonic.UltrasonicPort(dev.path, reconnect_s=0.05).start()
     try:
         time.sleep(0.2)
@@ -42,7 +42,7 @@ def test_ultrasonic_port_parses_split_frames_and_counts_bad_checksums():
 def test_imu_port_reconnects_when_the_port_comes_back(tmp_path):
     # The config names a stable path (as udev gives a real car); unplugging removes its device.
     link = tmp_path / "imu"
-    first = PtyDevice()
+    first = PtyPort("test")
     os.symlink(first.path, link)
     port = imu.ImuPort(str(link), reconnect_s=0.05).start()
     second = None
@@ -56,7 +56,7 @@ def test_imu_port_reconnects_when_the_port_comes_back(tmp_path):
         while port.health().reconnects == 0 and time.monotonic() < deadline:
             time.sleep(0.02)
         assert port.health().reconnects == 1 and not port.connected
-        second = PtyDevice()  # plugged back in: a new device behind the same path
+        second = PtyPort("test")  # plugged back in: a new device behind the same path
         os.unlink(link)
         os.symlink(second.path, link)
         deadline = time.monotonic() + 3.0
@@ -76,7 +76,7 @@ def test_imu_port_reconnects_when_the_port_comes_back(tmp_path):
 def test_maestro_port_writes_calibrated_targets_and_survives_a_missing_port(tmp_path):
     steering = maestro.Calibration(0, 1500.0, -1000.0)
     throttle = maestro.Calibration(1, 1500.0, 200.0)
-    dev = PtyDevice()
+    dev = PtyPort("test")
     port = maestro.MaestroPort(dev.path, steering, throttle, reconnect_s=0.5)
     try:
         assert port.command(0.1, 1.0, now=0.0)

@@ -26,6 +26,7 @@ import torch
 
 from marlcc.shared import metrics
 from marlcc.trainer.env_api import VecEnv
+from marlcc.trainer.sim.controllers import controller_policy
 
 Policy = Callable[[torch.Tensor], torch.Tensor]
 
@@ -100,20 +101,6 @@ def onnx_policy(path: str, action_scale: torch.Tensor | None = None) -> Policy:
         out = session.run([policy_meta.OUTPUT_NAME], {policy_meta.INPUT_NAME: flat})[0]
         return torch.from_numpy(out).reshape(*obs.shape[:-1], -1) * scale_t
     return act
-
-
-def controller_policy(env: VecEnv, name: str) -> Policy:
-    """A classical controller of the simulator (CACC or IDM, with FCFS crossing) on the observation."""
-    from marlcc.trainer.sim import controllers
-
-    cfg = getattr(env, "ctrl", None)
-    if cfg is None:
-        raise ValueError(f"controller {name!r} needs a FleetEnv (its `ctrl` spacing-policy configuration)")
-    if name == "cacc":
-        return lambda obs: controllers.cacc_actions(obs, cfg)
-    if name == "idm":
-        return lambda obs: controllers.idm_actions(obs, env.scenario.idm, cfg)
-    raise ValueError(f"unknown controller {name!r}; known: cacc, idm")
 
 
 def run_episodes(env: VecEnv, policy: Policy, episodes: int, seed: int, max_steps: int = 100_000

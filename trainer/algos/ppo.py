@@ -58,6 +58,7 @@ from torch import nn
 from marlcc.shared import features
 from marlcc.shared.observation import LAYOUT
 from marlcc.trainer import shapley
+from marlcc.trainer.algos import imitation
 from marlcc.trainer.env_api import StepResult, VecEnv, check_rollout_budget
 from marlcc.trainer.sim import controllers
 from marlcc.trainer.sim.controllers import ControllerConfig
@@ -245,8 +246,8 @@ class Args:
     @property
     def num_iterations(self) -> int:
         """PPO iterations in the budget, after the imitation frames (if any)."""
-        imitation = self.pretrain_rounds * self.pretrain_steps * self.num_envs if self.pretrain_controller else 0
-        return max(1, (self.total_env_steps - imitation) // self.frames_per_iteration)
+        imitation_frames = self.pretrain_rounds * self.pretrain_steps * self.num_envs if self.pretrain_controller else 0
+        return max(1, (self.total_env_steps - imitation_frames) // self.frames_per_iteration)
 
     @property
     def run_name(self) -> str:
@@ -872,7 +873,7 @@ class Learner:
         b_target = self.agent.value_norm(b_ret)
         B = b_obs.shape[0]
         mb = max(1, B // a.num_minibatches)
-        b_label = self._controller_labels(b_obs) if a.bc_coef > 0 else None
+        b_label = imitation.controller_labels(self.env, a.pretrain_controller, b_obs) if a.bc_coef > 0 else None
         stats: dict[str, list[float]] = {k: [] for k in ("policy_loss", "value_loss", "entropy", "approx_kl",
                                                            "clipfrac", "value_clipfrac", "bc_loss")}
         stop = False
@@ -938,64 +939,10 @@ class Learner:
         out.update(credit_stats)
         return out
 
-    @torch.no_grad()
-    def _controller_labels(self, obs: torch.Tensor) -> torch.Tensor:
-        """The pretrain controller's actions in [-1, 1] for observations [..., O]."""
-        from marlcc.trainer.evaluate import controller_policy
-
-        scale = self.env.action_scale.to(self.device)
-        return (controller_policy(self.env, self.args.pretrain_controller)(obs) / scale).clamp(-1.0, 1.0)
-
-    @torch.no_grad()
-    def _drive_and_label(self, drive_with_actor: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(obs [B, O], the controller's actions in [-1, 1] [B, A], states [T, E, S]) over `pretrain_steps`,
-        driving with the controller or with the actor's mean (DAgger: the states the actor itself visits)."""
-        a, e = self.args, self.env
-        scale = e.action_scale.to(self.device)
-        obs, targets, states = [], [], []
-        for _ in range(a.pretrain_steps):
-            mask = e.learning_mask.to(self.device).bool()
-            label = self._controller_labels(self._next.obs)
-            drive = self.agent.actor(self._next.obs).clamp(-1.0, 1.0) if drive_with_actor else label
-            obs.append(self._next.obs[mask])
-            targets.append(label[mask])
-            states.append(self._next.state)
-            self._next = e.step(torch.where(mask.unsqueeze(-1), drive, label) * scale)
-            self._track_episodes(self._next)
-            self.global_step += e.num_envs
-        return torch.cat(obs), torch.cat(targets), torch.stack(states)
-
-    def pretrain(self) -> dict[str, float]:
-        """Imitation of `pretrain_controller` by DAgger: round 0 drives with the controller, later rounds with
-        the actor; every visited observation is labelled with the controller's action and the actor's mean
-        regresses onto the aggregate. Normalizer statistics come from the first round."""
-        a = self.args
-        opt = torch.optim.Adam(self.agent.actor.net.parameters(), lr=1e-3)
-        data_obs, data_tgt = [], []
-        for round_ in range(a.pretrain_rounds):
-            obs, targets, states = self._drive_and_label(drive_with_actor=round_ > 0)
-            if round_ == 0:
-                self.agent.actor.obs_norm.update(obs)
-                self.agent.critic.obs_norm.update(obs)
-                self.agent.critic.state_norm.update(states)
-            data_obs.append(obs)
-            data_tgt.append(targets)
-            all_obs, all_tgt = torch.cat(data_obs), torch.cat(data_tgt)
-            for _ in range(a.pretrain_epochs):
-                for idx in torch.randperm(all_obs.shape[0], device=self.device).split(4096):
-                    loss = ((self.agent.actor.mean(all_obs[idx]) - all_tgt[idx]) ** 2).mean()
-                    opt.zero_grad()
-                    loss.backward()
-                    opt.step()
-        with torch.no_grad():
-            mse = ((self.agent.actor.mean(all_obs) - all_tgt) ** 2).mean().item()
-        self.pretrained = True
-        return {"imitation_mse": mse, "imitation_samples": float(all_obs.shape[0])}
-
     def iterate(self) -> dict[str, float]:
         """One rollout and one PPO update (after the imitation phase, if any); returns the statistics."""
         a = self.args
-        imitation = self.pretrain() if a.pretrain_controller and not self.pretrained else {}
+        imitated = imitation.pretrain(self) if a.pretrain_controller and not self.pretrained else {}
         if a.anneal_lr:
             frac = 1.0 - self.iteration / max(1, a.num_iterations)
             self.optimizer.param_groups[0]["lr"] = frac * a.learning_rate
@@ -1018,7 +965,7 @@ class Learner:
             episode_return=(sum(self.episode_returns) / len(self.episode_returns)) if self.episode_returns
             else float("nan"),
             learning_rate=self.optimizer.param_groups[0]["lr"],
-            **imitation,
+            **imitated,
         )
         for key, vals in self.episode_infos.items():
             stats[f"episode_{key}"] = sum(vals) / len(vals)

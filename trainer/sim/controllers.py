@@ -10,6 +10,9 @@ them, `Scenario.control_params`).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import torch
 
 from marlcc.shared import controllers as shared_controllers
@@ -44,3 +47,16 @@ def idm_actions(obs: torch.Tensor, idm: IdmParams, cfg: ControlParams,
                                idm.standstill_m, idm.max_accel_mps2, idm.comfort_decel_mps2, idm.exponent)
     along = along.clamp(-cfg.max_accel_mps2, cfg.max_accel_mps2)
     return torch.stack([along, torch.zeros_like(along) if lateral is None else lateral], dim=-1)
+
+
+def controller_policy(env: Any, name: str) -> Callable[[torch.Tensor], torch.Tensor]:
+    """A classical controller of the simulator (CACC or IDM, with FCFS crossing) as a policy on the observation
+    (`env`: a FleetEnv, whose `ctrl` holds the spacing policy)."""
+    cfg = getattr(env, "ctrl", None)
+    if cfg is None:
+        raise ValueError(f"controller {name!r} needs a FleetEnv (its `ctrl` spacing-policy configuration)")
+    if name == "cacc":
+        return lambda obs: cacc_actions(obs, cfg)
+    if name == "idm":
+        return lambda obs: idm_actions(obs, env.scenario.idm, cfg)
+    raise ValueError(f"unknown controller {name!r}; known: cacc, idm")

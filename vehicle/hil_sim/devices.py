@@ -21,6 +21,7 @@ import os
 import struct
 import termios
 import tty
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,6 +58,8 @@ class PtyPort:
         """Bytes handed to the runtime's side."""
         self.bytes_dropped = 0
         """Bytes lost: flushed as an unread backlog or refused by a full pty buffer."""
+        self.closed = False
+        """Unplugged: both ends closed, the path gone; writes are lost and reads give nothing."""
 
     def unread(self) -> int:
         """Bytes written here that the runtime has not read yet."""
@@ -64,6 +67,9 @@ class PtyPort:
         return struct.unpack("i", raw)[0]
 
     def write(self, data: bytes) -> None:
+        if self.closed:
+            self.bytes_dropped += len(data)
+            return
         backlog = self.unread()
         if backlog + len(data) > self.backlog_bytes:
             termios.tcflush(self._slave, termios.TCIFLUSH)
@@ -77,6 +83,8 @@ class PtyPort:
 
     def read(self) -> bytes:
         """What the runtime wrote since the last call (empty if nothing)."""
+        if self.closed:
+            return b""
         chunks = []
         while True:
             try:
@@ -89,6 +97,10 @@ class PtyPort:
         return b"".join(chunks)
 
     def close(self) -> None:
+        """Unplug the device (idempotent)."""
+        if self.closed:
+            return
+        self.closed = True
         for fd in (self.master, self._slave):
             try:
                 os.close(fd)
@@ -196,8 +208,11 @@ class MotorEmulator:
     """
 
     def __init__(self, world: World, car: int, calibration: MotorCalibration, injector: Injector,
-                 timeout_s: float = MAESTRO_TIMEOUT_S) -> None:
+                 timeout_s: float = MAESTRO_TIMEOUT_S,
+                 on_command: Callable[[float, float, float], None] | None = None) -> None:
         self.world, self.car, self.calibration, self.injector = world, car, calibration, injector
+        self.on_command = on_command
+        """Called with (time, speed set-point, steering angle) whenever a throttle target completes a command."""
         self.timeout_s = timeout_s
         self.port = PtyPort(f"car{car}.motor")
         self.parser = maestro.MaestroParser()
@@ -233,6 +248,8 @@ class MotorEmulator:
                 self.last_command_s = now
                 self._fresh = True
                 self.commands += 1
+                if c is cal.throttle and self.on_command is not None:  # the runtime writes steering, then throttle
+                    self.on_command(now, float(self.commanded[0]), float(self.commanded[1]))
                 return
         self.unknown_channel += 1
 

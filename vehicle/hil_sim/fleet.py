@@ -16,21 +16,20 @@ accepted itself; nothing it receives can raise out of its callbacks or its loop.
 
 Every process started here is stopped and reaped: SIGTERM then SIGKILL on the way out (also on Ctrl-C
 and on an exception), and each runtime gets PR_SET_PDEATHSIG so it dies with a launcher killed by -9.
+
+Here: the options, the cars' configs, the run loop (the world's clock, lockstep, supervision) and the result.
+The monitor's session is `hil_sim.monitor`; how a runtime process is started and measured, `hil_sim.processes`.
 """
 
 from __future__ import annotations
 
-import ctypes
 import json
 import math
 import os
 import resource
 import signal
-import socket
 import subprocess
-import sys
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,24 +50,21 @@ from marlcc.vehicle.hil_sim.devices import (
     MotorEmulator,
     UltrasonicEmulator,
 )
+from marlcc.vehicle.hil_sim.monitor import STATUS_FRESH_S, Monitor
+from marlcc.vehicle.hil_sim.processes import ProcStats, child_hook, endpoint, free_ports, own_cpu_s, vehicle_command
 from marlcc.vehicle.hil_sim.world import World, WorldConfig
 from marlcc.vehicle.keys import Roster, provision_fleet, write_tls_certificates
 from marlcc.vehicle.peers import (
-    MAX_MESSAGE_BYTES,
     MONITOR_COMMON_NAME,
-    ErrorLog,
-    PeerTable,
     TransportSecurity,
     access_control_rules,
     common_name,
-    zenoh_config,
 )
 from marlcc.vehicle.recorder import loads as status_json_loads
 from marlcc.vehicle.simclock import ClockWriter
 
 DEFAULT_POLICY = "models/testbed.onnx"
 EXIT_OK, EXIT_COLLISION, EXIT_NOT_ANSWERING, EXIT_STARTUP, EXIT_INTERRUPTED = 0, 3, 4, 5, 130
-_PR_SET_PDEATHSIG = 1
 MAX_CATCH_UP_STEPS = 50
 """--time real: a launcher starved for up to this many world periods catches up (world time keeps up with the
 runtimes' wall clocks); beyond it the backlog is dropped and counted as overrun steps."""
@@ -150,24 +146,6 @@ class FleetOptions:
                 raise ValueError(f"fault on car {fault.car}: the fleet has cars 0..{self.cars - 1}")
 
 
-def free_ports(count: int) -> list[int]:
-    """`count` distinct TCP ports free on 127.0.0.1 right now."""
-    socks = []
-    try:
-        for _ in range(count):
-            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
-
-def endpoint(port: int, tls: bool = False) -> str:
-    return f"{'tls' if tls else 'tcp'}/127.0.0.1:{port}"
-
-
 def car_config_dict(car: int, options: FleetOptions, start_s_m: float, ports: list[int], device_paths: dict,
                     fleet_name: str, run_dir: Path, track_name: str = "testbed") -> dict[str, Any]:
     """One car's config (the runtime's schema, validated by its own writer): ptys, endpoints, controller, start."""
@@ -202,114 +180,6 @@ def motor_calibration(cfg: car_config.CarConfig) -> MotorCalibration:
     """The Maestro mapping the emulated car honours: exactly the one its config tells the runtime."""
     return MotorCalibration(steering=cfg.calibration.steering.to_maestro(),
                             throttle=cfg.calibration.throttle.to_maestro())
-
-
-def _child_hook(niceness: int) -> Callable[[], None] | None:
-    """A preexec hook making the child die with SIGTERM when the launcher dies (Linux) and run `niceness` below
-    the launcher's priority, or None where neither applies.
-
-    libc is resolved here in the parent, so the child only calls a function pointer and a syscall between fork
-    and exec (the runtimes are started before the launcher opens Zenoh, while it has no busy threads).
-    """
-    try:
-        prctl = ctypes.CDLL("libc.so.6", use_errno=True).prctl
-    except OSError:
-        prctl = None
-    if prctl is None and niceness == 0:
-        return None
-
-    def hook() -> None:
-        if prctl is not None:
-            prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-        if niceness:
-            os.nice(niceness)
-
-    return hook
-
-
-def vehicle_command() -> list[str]:
-    """The `marlcc-vehicle` console script of this environment (or the module, if the script is missing)."""
-    script = Path(sys.executable).parent / "marlcc-vehicle"
-    return [str(script)] if script.exists() else [sys.executable, "-m", "marlcc.vehicle.cli"]
-
-
-@dataclass
-class ProcStats:
-    """CPU and memory of one process, read from /proc (Linux)."""
-
-    pid: int
-    cpu_s_start: float = 0.0
-    cpu_s_end: float = 0.0
-    rss_peak_mb: float = 0.0
-
-    def sample(self) -> None:
-        try:
-            with open(f"/proc/{self.pid}/stat") as fh:
-                parts = fh.read().rsplit(")", 1)[1].split()
-            ticks = os.sysconf("SC_CLK_TCK")
-            self.cpu_s_end = (int(parts[11]) + int(parts[12])) / ticks
-            with open(f"/proc/{self.pid}/status") as fh:
-                for line in fh:
-                    if line.startswith("VmRSS:"):
-                        self.rss_peak_mb = max(self.rss_peak_mb, int(line.split()[1]) / 1024.0)
-        except (OSError, IndexError, ValueError):
-            pass
-
-
-def _own_cpu_s() -> float:
-    usage = resource.getrusage(resource.RUSAGE_SELF)
-    return usage.ru_utime + usage.ru_stime
-
-
-STATUS_FRESH_S = 5.0
-"""A status whose wall_s is further than this from the launcher's clock is refused (stale, replayed, forged)."""
-
-
-class Monitor:
-    """The launcher's Zenoh session: status and belief of every car into ring buffers (callbacks only append);
-    `table` verifies the beliefs as a car does (signature, roster, freshness, replay)."""
-
-    def __init__(self, fleet_name: str, listen_port: int, car_ports: list[int], roster: Roster,
-                 stale_after_s: float = car_config.PeersSection.stale_after_s,
-                 transport: TransportSecurity | None = None, wall: Callable[[], float] = time.time) -> None:
-        import zenoh  # the launcher's only Zenoh use; imported here so the world runs without it
-
-        self.fleet = fleet_name
-        self.wall = wall
-        """The fleet's wall clock (the emulated one in a lockstep run): receive stamps."""
-        self.table = PeerTable(fleet_name, None, None, stale_after_s, car_config.PeersSection.alive_after_s, roster)
-        self.errors: ErrorLog = self.table.errors
-        self.status: deque[tuple[float, str, bytes]] = deque(maxlen=4096)
-        self.beliefs: deque[tuple[float, str, bytes]] = deque(maxlen=65536)
-        tls = transport is not None
-        self._session = zenoh.open(zenoh_config([endpoint(listen_port, tls)], [endpoint(p, tls) for p in car_ports],
-                                                False, transport))
-        self._subs = [
-            self._session.declare_subscriber(topics.STATUS.subscription(fleet_name), self._on(self.status)),
-            self._session.declare_subscriber(topics.BELIEF.subscription(fleet_name), self._on(self.beliefs)),
-        ]
-
-    def _on(self, buffer: deque) -> Callable[[Any], None]:
-        def callback(sample: Any) -> None:
-            try:
-                if len(sample.payload) > MAX_MESSAGE_BYTES:
-                    self.table.drop("oversize")
-                    return
-                buffer.append((self.wall(), str(sample.key_expr), sample.payload.to_bytes()))
-            except Exception as exc:  # never into Zenoh's thread
-                self.errors.record("monitor callback", exc)
-        return callback
-
-    def drain(self, buffer: deque) -> list[tuple[float, str, bytes]]:
-        out = []
-        while buffer:
-            out.append(buffer.popleft())
-        return out
-
-    def close(self) -> None:
-        for sub in self._subs:
-            sub.undeclare()
-        self._session.close()
 
 
 @dataclass
@@ -474,7 +344,7 @@ class Fleet:
             self.motors.append(motor)
             data["devices"]["motor"] = motor.port.path
             car_config.write_config(data, self.run_dir / f"car{car}.toml")
-        hook = _child_hook(opts.runtime_niceness)
+        hook = child_hook(opts.runtime_niceness)
         for car in range(opts.cars if opts.spawn else 0):
             log = open(self.run_dir / f"car{car}.log", "w")  # noqa: SIM115 (closed in close())
             self._log_files.append(log)
@@ -558,7 +428,7 @@ class Fleet:
         opts = self.options
         dt = 1.0 / opts.world_rate_hz
         previous = {s: signal.signal(s, self._handle_signal) for s in (signal.SIGTERM, signal.SIGINT)}
-        clock = _RunClock(start_mono=time.monotonic(), world_cpu_start=_own_cpu_s())
+        clock = _RunClock(start_mono=time.monotonic(), world_cpu_start=own_cpu_s())
         clock.pace_origin = clock.start_mono
         next_check = clock.start_mono
         outcome: tuple[str, int] | None = None
@@ -592,7 +462,7 @@ class Fleet:
         return FleetResult(
             options=opts, world=self.world, cars=self.records, proc_stats=self.proc_stats,
             ready_wall_s=clock.ready_wall, ready_index=clock.ready_index, end_reason=end_reason,
-            exit_code=exit_code, world_cpu_s=_own_cpu_s() - clock.world_cpu_start,
+            exit_code=exit_code, world_cpu_s=own_cpu_s() - clock.world_cpu_start,
             world_rss_peak_mb=usage.ru_maxrss / 1024.0, overrun_steps=clock.overrun_steps,
             late_ticks=clock.late_ticks, device_stats=self.device_stats(), monitor=self.monitor_counts(),
             driving_wall_s=end_mono - clock.ready_mono if clock.ready_mono is not None else 0.0,
@@ -707,7 +577,7 @@ class Fleet:
             if all(r.status_count for r in self.records):
                 clock.ready_mono, clock.ready_wall, clock.ready_index = now_mono, self.wall(), self.world.truth.size
                 clock.ready_world_s = world_s
-                clock.world_cpu_start = _own_cpu_s()
+                clock.world_cpu_start = own_cpu_s()
                 for inj in self.injectors:
                     inj.origin_s = world_s
                 for st in self.proc_stats:

@@ -11,6 +11,15 @@ Cars start on a starting grid (`shared.track.start_grid`, on the centreline): `g
 is told; the world places every car at a random offset from its grid pose (up to `start_jitter_m` along and
 across the track, `start_jitter_rad` in heading), as a person putting toy cars on their marks would, so
 a car's start belief is never the world's truth.
+
+The world's sensors are not the estimator's measurement model: each car draws its own imperfections, the
+car's filter knows none of them (so a model mismatch shows in the belief figures instead of being impossible
+by construction): every range finder sits a little off its nominal mount (position and yaw), the world's
+beam is cast with five rays where the filter casts three, a range is measured on the
+world as it was `range_latency_s` earlier (echo time and the part's filtering), and the IMU is mounted
+with a yaw misalignment and has per-axis scale errors besides its biases. `WorldConfig.ideal()` turns all
+of it off (and the noise): that world's sensors are exactly the shared measurement models (tests hold them
+to it).
 """
 
 from __future__ import annotations
@@ -28,9 +37,24 @@ from marlcc.shared.xp import wrap_angle
 IMU_ACCEL_BIAS_STD_MPS2 = 0.02
 """1-sigma turn-on accelerometer bias drawn per car and axis (not in shared.sensors: only the emulator draws it)."""
 ULTRASONIC_DROPOUT = 0.02
+"""Probability that one ultrasonic reading is missing (no frame at all)."""
 START_JITTER_M = 0.03
 START_JITTER_RAD = math.radians(3.0)
-"""Probability that one ultrasonic reading is missing (no frame at all)."""
+MOUNT_OFFSET_STD_M = 0.004
+"""1-sigma error of each range finder's position on the car, along and across (a hand-glued bracket)."""
+MOUNT_YAW_STD_RAD = math.radians(1.5)
+"""1-sigma error of each range finder's pointing direction."""
+BEAM_HALF_ANGLE_RAD = sensors.ULTRASONIC_BEAM_HALF_ANGLE_RAD
+"""Half-width of the world's beam. The filter's 8 degrees: a cone of 9 degrees already changed the ranges along the
+testbed's lap by 0.78 m at the 90th percentile (grazing walls), a different sensor rather than an imperfect one."""
+BEAM_RAYS = 5
+"""Rays the world casts across each beam (the filter casts 3: the world's beam also sees what falls between them)."""
+RANGE_LATENCY_S = 0.03
+"""A range reading describes the world this long before its frame goes out."""
+IMU_MISALIGNMENT_STD_RAD = math.radians(1.0)
+"""1-sigma yaw misalignment of the IMU's axes against the car's body axes."""
+IMU_SCALE_STD = 0.01
+"""1-sigma scale-factor error per accelerometer and gyro axis."""
 
 
 @dataclass(frozen=True)
@@ -45,8 +69,6 @@ class WorldConfig:
     """Nominal car; each car is drawn around it with `randomization`."""
     randomization: model.Randomization = field(default_factory=model.Randomization)
     """Spreads of friction, actuator lag and wheelbase across cars."""
-    rays_per_beam: int = 3
-    """Rays cast across each ultrasonic cone (centre and both edges)."""
     range_noise_m: float = sensors.ULTRASONIC_NOISE_M
     """1-sigma ultrasonic range noise."""
     range_dropout: float = ULTRASONIC_DROPOUT
@@ -63,14 +85,46 @@ class WorldConfig:
     """Largest offset of a car's start from its grid position, along and across the track (uniform)."""
     start_jitter_rad: float = START_JITTER_RAD
     """Largest offset of a car's start heading from the grid's (uniform)."""
+    grid_s: tuple[float, ...] | None = None
+    """Each car's grid position along the track, m (None: `shared.track.start_grid`, evenly spaced)."""
+    mount_offset_std_m: float = MOUNT_OFFSET_STD_M
+    """1-sigma error of each range finder's position, drawn per car and beam."""
+    mount_yaw_std_rad: float = MOUNT_YAW_STD_RAD
+    """1-sigma error of each range finder's direction, drawn per car and beam."""
+    beam_half_angle_rad: float = BEAM_HALF_ANGLE_RAD
+    """Half-width of the emulated ultrasonic cone."""
+    beam_rays: int = BEAM_RAYS
+    """Rays cast across each emulated cone (edges included); the nearest hit is the reading."""
+    range_latency_s: float = RANGE_LATENCY_S
+    """Age of the world a range reading describes."""
+    imu_misalignment_std_rad: float = IMU_MISALIGNMENT_STD_RAD
+    """1-sigma yaw misalignment of each car's IMU."""
+    imu_scale_std: float = IMU_SCALE_STD
+    """1-sigma scale-factor error per IMU axis (accelerometer and gyro), drawn per car."""
+
+    @classmethod
+    def ideal(cls, **overrides) -> WorldConfig:
+        """A world whose sensors are exactly the shared measurement models: no noise, bias, dropout or
+        imperfection (its beams are the filter's three rays over 8 degrees)."""
+        quiet = dict(range_noise_m=0.0, range_dropout=0.0, accel_noise_mps2=0.0, gyro_noise_radps=0.0,
+                     gyro_bias_std_radps=0.0, accel_bias_std_mps2=0.0, mount_offset_std_m=0.0,
+                     mount_yaw_std_rad=0.0, beam_half_angle_rad=sensors.ULTRASONIC_BEAM_HALF_ANGLE_RAD,
+                     beam_rays=3, range_latency_s=0.0, imu_misalignment_std_rad=0.0, imu_scale_std=0.0)
+        return cls(**{**quiet, **overrides})
 
     def __post_init__(self) -> None:
         if self.cars < 1:
             raise ValueError(f"cars must be >= 1, got {self.cars}")
         if not 0.0 <= self.range_dropout < 1.0:
             raise ValueError(f"range_dropout must be in [0, 1), got {self.range_dropout}")
-        if self.rays_per_beam < 1:
-            raise ValueError(f"rays_per_beam must be >= 1, got {self.rays_per_beam}")
+        if self.beam_rays < 1:
+            raise ValueError(f"beam_rays must be >= 1, got {self.beam_rays}")
+        if self.grid_s is not None and len(self.grid_s) != self.cars:
+            raise ValueError(f"grid_s names {len(self.grid_s)} positions for {self.cars} cars")
+        for name in ("mount_offset_std_m", "mount_yaw_std_rad", "beam_half_angle_rad", "range_latency_s",
+                     "imu_misalignment_std_rad", "imu_scale_std"):
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)
@@ -189,7 +243,7 @@ class World:
         self.params = model.randomize(config.params, self.rng, (n,), config.randomization)
         self.gyro_bias = self.rng.normal(0.0, config.gyro_bias_std_radps, size=(n, 3))
         self.accel_bias = self.rng.normal(0.0, config.accel_bias_std_mps2, size=(n, 3))
-        self.grid_s = start_grid(track, n)
+        self.grid_s = start_grid(track, n) if config.grid_s is None else np.asarray(config.grid_s, dtype=float)
         """[N] along-track grid position of every car (on the centreline, heading along it): the cars' configs."""
         ds, dd = self.rng.uniform(-config.start_jitter_m, config.start_jitter_m, size=(2, n))
         dpsi = self.rng.uniform(-config.start_jitter_rad, config.start_jitter_rad, size=n)
@@ -210,6 +264,14 @@ class World:
         """One entry per contact onset: time, kind ('wall' or 'car'), cars, position."""
         self._walls = track.walls
         self.truth = TruthLog(n)
+        self.mount_error = np.concatenate([
+            self.rng.normal(0.0, config.mount_offset_std_m, size=(n, len(sensors.MOUNTS), 2)),
+            self.rng.normal(0.0, config.mount_yaw_std_rad, size=(n, len(sensors.MOUNTS), 1))], axis=-1)
+        """[N, B, 3] each range finder's error against its nominal mount: ahead (m), left (m), yaw (rad)."""
+        self.imu_misalignment = self.rng.normal(0.0, config.imu_misalignment_std_rad, size=n)
+        """[N] yaw of each IMU's axes against its car's body axes."""
+        self.imu_scale = 1.0 + self.rng.normal(0.0, config.imu_scale_std, size=(n, 2, 3))
+        """[N, 2, 3] scale factor of each accelerometer (row 0) and gyro (row 1) axis."""
 
     @property
     def cars(self) -> int:
@@ -256,30 +318,55 @@ class World:
         })
 
     def imu(self, car: int) -> ImuReading:
-        """The IMU at the car's reference point: specific force with gravity on z, rates, angles; noise and bias."""
+        """The IMU at the car's reference point: specific force with gravity on z, rates, angles, read through the
+        IMU's misalignment and scale errors, with noise and bias."""
         cfg = self.config
         v, r = self.x[car, 3], self.x[car, 4]
         v_dot, r_dot = self.x_dot[car, 3], self.x_dot[car, 4]
         ell = self.params.ref_offset_m[car]
         # Acceleration of a point at distance ell ahead of the rear axle (as shared.estimation.hx_imu).
         accel = np.array([v_dot - ell * r * r, v * r + ell * r_dot, model.GRAVITY_MPS2])
+        accel = self.imu_scale[car, 0] * _yaw_rotate(accel, self.imu_misalignment[car])
         accel += self.accel_bias[car] + self.rng.normal(0.0, cfg.accel_noise_mps2, 3)
-        gyro = np.array([0.0, 0.0, r]) + self.gyro_bias[car] + self.rng.normal(0.0, cfg.gyro_noise_radps, 3)
+        gyro = self.imu_scale[car, 1] * np.array([0.0, 0.0, r])
+        gyro += self.gyro_bias[car] + self.rng.normal(0.0, cfg.gyro_noise_radps, 3)
         yaw = wrap_angle(self.x[car, 2] - self.heading_at_power_on[car] + self.gyro_bias[car, 2] * self.time_s)
         angles = np.array([0.0, 0.0, yaw]) + self.rng.normal(0.0, math.radians(0.05), 3)
         return ImuReading(accel, gyro, angles)
 
+    def mounts(self, car: int, nominal: tuple[sensors.Mount, ...] = sensors.MOUNTS) -> tuple[sensors.Mount, ...]:
+        """Where car `car`'s range finders really sit: the nominal mounts moved by the car's mounting errors."""
+        err = self.mount_error[car]
+        return tuple(sensors.Mount(m.name, m.x_m + float(err[i, 0]), m.y_m + float(err[i, 1]),
+                                   m.yaw_rad + float(err[i, 2])) for i, m in enumerate(nominal))
+
+    def _measured_state(self) -> np.ndarray:
+        """[N, 5] the world `range_latency_s` ago (the newest logged step not after it; now if there is none)."""
+        if self.config.range_latency_s <= 0.0 or self.truth.size == 0:
+            return self.x
+        i = int(np.searchsorted(self.truth.t, self.time_s - self.config.range_latency_s, side="right")) - 1
+        return self.truth.x[i] if i >= 0 else self.x
+
     def ranges(self, car: int, mounts: tuple[sensors.Mount, ...] = sensors.MOUNTS) -> np.ndarray:
-        """Ultrasonic ranges [B] of one car, m: walls and the other cars' footprints, noise, NaN on dropout."""
+        """Ultrasonic ranges [B] of one car, m: walls and the other cars' footprints as they were `range_latency_s`
+        ago, through the car's real mounts and the world's beam; noise, NaN on dropout."""
         cfg = self.config
-        edges = footprints(self.x, self.params)
+        x_then = self._measured_state()
+        edges = footprints(x_then, self.params)
         others = np.delete(edges, car, axis=0).reshape(-1, 4)
         segments = np.vstack([self._walls, others])
-        x, y, psi = self.x[car, 0], self.x[car, 1], self.x[car, 2]
-        ox, oy, ang = sensors.beam_origins(np.array([x]), np.array([y]), np.array([psi]), mounts)
-        true = sensors.cast_ranges(ox[0], oy[0], ang[0], wall_segments(segments), cfg.rays_per_beam)
+        x, y, psi = x_then[car, 0], x_then[car, 1], x_then[car, 2]
+        ox, oy, ang = sensors.beam_origins(np.array([x]), np.array([y]), np.array([psi]), self.mounts(car, mounts))
+        true = sensors.cast_ranges(ox[0], oy[0], ang[0], wall_segments(segments), cfg.beam_rays,
+                                   cfg.beam_half_angle_rad)
         noisy = true + self.rng.normal(0.0, cfg.range_noise_m, true.shape)
         noisy = np.where(true >= sensors.ULTRASONIC_MAX_M, sensors.ULTRASONIC_MAX_M,
                          np.clip(noisy, sensors.ULTRASONIC_MIN_M, sensors.ULTRASONIC_MAX_M))
         noisy[self.rng.random(true.shape) < cfg.range_dropout] = np.nan
         return noisy
+
+
+def _yaw_rotate(v: np.ndarray, angle: float) -> np.ndarray:
+    """v [3] expressed in axes turned by `angle` about z."""
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([c * v[0] + s * v[1], -s * v[0] + c * v[1], v[2]])

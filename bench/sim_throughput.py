@@ -1,11 +1,15 @@
 """Agent-steps per second of the fleet simulator (sensing, comms and beliefs on) against VMAS, same run.
 
-    .venv/bin/python bench/sim_throughput.py [--json out.json] [--threads 1] [--steps 10] [--compile]
+    .venv/bin/python bench/sim_throughput.py [--json out.json] [--threads 1] [--steps 10] [--compile] \
+        [--grid testbed:64x5,testbed:256x10,ring:256x20 ...] [--no-vmas] [--stages]
 
-Ours: `FleetEnv` on the testbed map with N cars (5 ultrasonic beams x 3 rays against walls and the
-nearest cars at 10 Hz, IMU, a 5-state UKF per car, the lossy delayed broadcast, observations).
-VMAS: the `navigation` scenario (holonomic agents with LIDAR) with the same envs and agents, zero
-actions. Rows: impl, envs, agents, agent_steps_per_s (median over timing blocks), ms_per_step.
+Ours: `FleetEnv` with N cars (5 ultrasonic beams x 3 rays against walls and the nearest cars at 10 Hz, IMU, a
+5-state UKF per car, the lossy delayed broadcast, observations). On the ring, N other than 22 keeps the
+circumference per car (230 m / 22). VMAS: the `navigation` scenario (holonomic agents with LIDAR) with the same
+envs and agents, zero actions. Rows: impl, scenario, envs, agents, agent_steps_per_s (median over timing
+blocks), ms_per_step. `--compile` adds a torch.compile'd row for every grid point; `--stages` the
+milliseconds per step of each stage of `FleetEnv.step` (`trainer.sim.stages`) at every point, in the JSON
+and printed.
 """
 
 from __future__ import annotations
@@ -19,9 +23,22 @@ import torch
 
 import marlcc.trainer  # noqa: F401
 from marlcc.trainer.sim.env import FleetEnv, SimConfig
+from marlcc.trainer.sim.stages import StageTimes
 
-GRID = ((64, 5), (64, 10), (256, 5), (256, 10))
-TARGET = (256, 10)
+GRID = ("testbed:64x5", "testbed:64x10", "testbed:256x5", "testbed:256x10", "testbed:1024x5", "testbed:1024x10",
+        "ring:64x20", "ring:256x20", "ring:64x100")
+TARGET = ("testbed", 256, 10)
+RING_M_PER_CAR = 230.0 / 22
+
+
+def parse_point(text: str) -> tuple[str, int, int]:
+    """'testbed:256x10' -> ('testbed', 256, 10)."""
+    try:
+        scenario, size = text.split(":")
+        envs, agents = (int(v) for v in size.split("x"))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"grid point {text!r}: want SCENARIO:ENVSxAGENTS (testbed:256x10)") from err
+    return scenario, envs, agents
 
 
 def _time(step, steps: int, warmup: int = 3, blocks: int = 3) -> float:
@@ -37,11 +54,23 @@ def _time(step, steps: int, warmup: int = 3, blocks: int = 3) -> float:
     return statistics.median(per)
 
 
-def ours(envs: int, agents: int, steps: int, compiled: bool) -> float:
-    env = FleetEnv("testbed", SimConfig(num_envs=envs, seed=0, terminate_on_collision=False, compile=compiled),
-                   num_agents=agents)
+def make_env(scenario: str, envs: int, agents: int, compiled: bool) -> FleetEnv:
+    kwargs = {"circumference_m": RING_M_PER_CAR * agents} if scenario == "ring" else {}
+    return FleetEnv(scenario, SimConfig(num_envs=envs, seed=0, terminate_on_collision=False, compile=compiled),
+                    num_agents=agents, **kwargs)
+
+
+def ours(scenario: str, envs: int, agents: int, steps: int, compiled: bool, stages: bool) -> tuple[float, dict]:
+    """(median seconds per step, ms per step of each stage or {})."""
+    env = make_env(scenario, envs, agents, compiled)
     actions = env.default_actions()
-    return _time(lambda: env.step(actions), steps)
+    sec = _time(lambda: env.step(actions), steps)
+    if not stages:
+        return sec, {}
+    env.stage_times = StageTimes()
+    for _ in range(steps):
+        env.step(actions)
+    return sec, env.stage_times.per_step_ms(steps)
 
 
 def vmas_navigation(envs: int, agents: int, steps: int) -> float:
@@ -58,28 +87,36 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", help="write the rows here")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1 is fastest when busy)")
     parser.add_argument("--steps", type=int, default=10, help="steps per timing block")
-    parser.add_argument("--compile", action="store_true", help="also time torch.compile'd ray casts at E=256, N=10")
+    parser.add_argument("--compile", action="store_true", help="also time torch.compile'd steps at every point")
+    parser.add_argument("--grid", nargs="+", type=parse_point, default=[parse_point(p) for p in GRID],
+                        help="points SCENARIO:ENVSxAGENTS (default: %(default)s)")
+    parser.add_argument("--no-vmas", action="store_true", help="skip VMAS")
+    parser.add_argument("--stages", action="store_true", help="per-stage milliseconds of each of our rows")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     rows = []
-    for envs, agents in GRID:
-        for impl, fn in (("marlcc", lambda e, n: ours(e, n, args.steps, False)),
-                         ("vmas-navigation", lambda e, n: vmas_navigation(e, n, args.steps))):
-            sec = fn(envs, agents)
-            rows.append({"impl": impl, "envs": envs, "agents": agents, "agent_steps_per_s": envs * agents / sec,
-                         "ms_per_step": 1e3 * sec, "threads": args.threads})
-    if args.compile:
-        sec = ours(*TARGET, args.steps, True)
-        rows.append({"impl": "marlcc-compiled", "envs": TARGET[0], "agents": TARGET[1],
-                     "agent_steps_per_s": TARGET[0] * TARGET[1] / sec, "ms_per_step": 1e3 * sec,
-                     "threads": args.threads})
-    print(f"{'impl':<18} {'envs':>5} {'agents':>6} {'agent-steps/s':>14} {'ms/step':>9}")
-    for r in rows:
-        rate, ms = r["agent_steps_per_s"], r["ms_per_step"]
-        print(f"{r['impl']:<18} {r['envs']:>5} {r['agents']:>6} {rate:>14,.0f} {ms:>9.1f}")
+
+    def add(impl: str, scenario: str, envs: int, agents: int, sec: float, stages: dict) -> None:
+        row = {"impl": impl, "scenario": scenario, "envs": envs, "agents": agents,
+               "agent_steps_per_s": envs * agents / sec, "ms_per_step": 1e3 * sec, "threads": args.threads}
+        if stages:
+            row["stage_ms"] = stages
+        rows.append(row)
+        print(f"{impl:<18} {scenario:<8} {envs:>5} {agents:>6} {envs * agents / sec:>14,.0f} {1e3 * sec:>9.1f}",
+              flush=True)
+        for name, ms in stages.items():
+            print(f"    {name:<16} {ms:8.2f} ms")
+
+    print(f"{'impl':<18} {'scenario':<8} {'envs':>5} {'agents':>6} {'agent-steps/s':>14} {'ms/step':>9}")
+    for scenario, envs, agents in args.grid:
+        for compiled in (False, True) if args.compile else (False,):
+            sec, stages = ours(scenario, envs, agents, args.steps, compiled, args.stages)
+            add("marlcc-compiled" if compiled else "marlcc", scenario, envs, agents, sec, stages)
+        if not args.no_vmas:
+            add("vmas-navigation", "-", envs, agents, vmas_navigation(envs, agents, args.steps), {})
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"rows": rows, "target": {"envs": TARGET[0], "agents": TARGET[1],
+            json.dump({"rows": rows, "target": {"scenario": TARGET[0], "envs": TARGET[1], "agents": TARGET[2],
                                                 "agent_steps_per_s": 200_000}}, fh, indent=2)
     return 0
 

@@ -1,6 +1,7 @@
 """Training throughput: environment frames per second with learning included (rollout + PPO update).
 
-    .venv/bin/python bench/train_throughput.py [--scenario ring] [--agents 10] [--envs 64] [--json out.json]
+    .venv/bin/python bench/train_throughput.py [--scenario ring] [--agents 10] [--envs 64] [--compile-sim]
+        [--json out.json]
 
 For each algorithm, a learner is built, one warm-up iteration is run, then `--iterations` timed
 iterations; frames/s = frames / wall time of those iterations. `credit %` is the share of the
@@ -25,7 +26,8 @@ BENCHMARL_MAPPO_FPS = 312.0
 def measure(algorithm: str, a: argparse.Namespace) -> dict:
     args = ppo.Args(scenario=a.scenario, algorithm=algorithm, num_agents=a.agents, num_envs=a.envs,
                     num_steps=a.steps, total_env_steps=a.envs * a.steps * (a.iterations + 1), seed=0,
-                    shapley_samples=a.samples, shapley_method=a.shapley_method, update_epochs=a.epochs)
+                    shapley_samples=a.samples, shapley_method=a.shapley_method, update_epochs=a.epochs,
+                    compile_sim=a.compile_sim)
     learner = ppo.Learner(args)
     learner.iterate()  # warm-up
     t0 = time.perf_counter()
@@ -39,6 +41,7 @@ def measure(algorithm: str, a: argparse.Namespace) -> dict:
     frames = a.envs * a.steps * a.iterations
     return {"algorithm": algorithm, "scenario": a.scenario, "agents": a.agents, "envs": a.envs, "steps": a.steps,
             "update_epochs": a.epochs, "shapley_method": a.shapley_method, "shapley_samples": a.samples,
+            "compile_sim": a.compile_sim,
             "frames_per_s": round(frames / wall, 1), "agent_steps_per_s": round(frames * a.agents / wall, 1),
             "rollout_share": round(rollout / wall, 3), "update_share": round(update / wall, 3),
             "credit_share": round(credit / wall, 3), "vs_benchmarl": round(frames / wall / BENCHMARL_MAPPO_FPS, 2)}
@@ -56,6 +59,7 @@ def main() -> None:
     p.add_argument("--shapley-method", default="auto")
     p.add_argument("--algorithms", nargs="+", default=["marlcc", "mappo"])
     p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--compile-sim", action="store_true", help="torch.compile the simulator's ray casts")
     p.add_argument("--json", type=pathlib.Path)
     a = p.parse_args()
     if a.threads:

@@ -104,15 +104,16 @@ def ray_offsets(rays_per_beam: int, half_angle_rad: float = ULTRASONIC_BEAM_HALF
 
 
 def cast_ranges(ox: Any, oy: Any, angle: Any, segments: tuple[Any, Any, Any, Any], rays_per_beam: int = 3,
-                half_angle_rad: float = ULTRASONIC_BEAM_HALF_ANGLE_RAD) -> Any:
-    """Nearest hit of each beam [..., B] against segments (x1, y1, x2, y2), each of shape [..., M] or [M].
+                half_angle_rad: float = ULTRASONIC_BEAM_HALF_ANGLE_RAD, per_beam: bool = False) -> Any:
+    """Nearest hit of each beam [..., B] against segments (x1, y1, x2, y2), each of shape [..., M] or [M]
+    (with per_beam, [..., B, M]: each beam its own candidates).
 
     A beam is `rays_per_beam` rays across its cone (half-width `half_angle_rad`); it reads the nearest. Misses
     read ULTRASONIC_MAX_M, and anything beyond the sensor's range as well; nothing reads closer than
     ULTRASONIC_MIN_M.
     """
     xp = ops_for(ox)
-    x1, y1, x2, y2 = (seg[..., None, :] for seg in segments)  # [..., 1, M] against beams [..., B, 1]
+    x1, y1, x2, y2 = segments if per_beam else (seg[..., None, :] for seg in segments)  # [..., 1 or B, M]
     best = None
     for off in ray_offsets(rays_per_beam, half_angle_rad):
         a = angle + off

@@ -52,7 +52,7 @@ def _nees(use_ranges: bool, q_scale: float = 1.0, exact: bool = True) -> float:
             if exact:
                 hx = bf.full_range_model(routes, route, cand, mounts, 3)
             else:
-                hx = bf.range_model(routes, route, *bf.associate(b.mean, routes, route, cand, mounts, 3), mounts, 3)
+                hx = bf.range_model(routes, route, *bf.associate(b.mean, routes, route, cand, mounts, 3)[:2], mounts, 3)
             b, _ = bf.update(b, meas, hx, torch.full_like(meas, NOISE.range_std_m ** 2), lap, valid=clean < 4.49,
                              per_component_gate=True, max_spread=estimation.AMBIGUOUS_RANGE_STD_M)
         err = b.mean - z
@@ -88,7 +88,7 @@ def test_associated_range_model_equals_hx_ranges_near_the_mean(rng):
     z[..., 1] = torch.as_tensor(rng.normal(0, 0.05, (n, 1)), dtype=torch.float32)
     z[..., 2] = torch.as_tensor(rng.normal(0, 0.1, (n, 1)), dtype=torch.float32)
     cand = index.candidates(z[..., 0], route)
-    fast = bf.range_model(routes, route, *bf.associate(z, routes, route, cand, mounts, 3), mounts, 3)
+    fast = bf.range_model(routes, route, *bf.associate(z, routes, route, cand, mounts, 3)[:2], mounts, 3)
     exact = bf.full_range_model(routes, route, cand, mounts, 3)
     nudged = z + torch.tensor([0.05, 0.0, 0.03, 0.0, 0.0])  # ~ the sigma-point spread
     torch.testing.assert_close(fast(z.unsqueeze(-2)), exact(z.unsqueeze(-2)), atol=1e-4, rtol=0)

@@ -140,3 +140,39 @@ def test_reward_overrides_replace_weights_and_unknown_names_are_refused():
         "testbed", SimConfig(num_envs=2, seed=0)).weights.progress
     with pytest.raises(ValueError, match="unknown reward weights \\['colision'\\]"):
         FleetEnv("testbed", SimConfig(num_envs=2, seed=0, reward_overrides={"colision": 50.0}))
+
+
+def test_compiled_steps_equal_eager_steps():
+    """SimConfig.compile (torch.compile'd ray casts) changes the speed, not the simulation: 1e-5 over 12 steps,
+    six of them range ticks with cars in the beams."""
+    def run(compiled: bool) -> list[torch.Tensor]:
+        env = FleetEnv("testbed", SimConfig(num_envs=2, seed=3, compile=compiled), num_agents=4)
+        out = []
+        for _ in range(12):
+            r = env.step(env.default_actions())
+            out += [r.obs, env.state.mean, env.state.ranges, env.state.wall_front]
+        return out
+
+    import warnings
+
+    eager = run(False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        compiled = run(True)
+    assert not [w for w in caught if "torch.compile failed" in str(w.message)]  # it compiled: no eager fallback
+    for a, b in zip(eager, compiled, strict=True):
+        torch.testing.assert_close(b, a, atol=1e-5, rtol=1e-5)
+    assert torch.isfinite(eager[-2]).all() and (eager[-2] < 4.5).any()  # the ranges saw something
+
+
+def test_stage_times_add_up_to_the_step():
+    from marlcc.trainer.sim.stages import StageTimes
+
+    ticks = iter(range(10_000))
+    env = FleetEnv("testbed", SimConfig(num_envs=2, seed=0), num_agents=3)
+    env.stage_times = StageTimes(clock=lambda: float(next(ticks)))  # each stage lasts one tick of a fake clock
+    for _ in range(4):
+        env.step(env.default_actions())
+    times = env.stage_times
+    assert times.calls["dynamics"] == 4 and times.calls["sensing_ranges"] == 2 and times.calls["association"] == 2
+    assert times.per_step_ms(4)["dynamics"] == pytest.approx(1e3 * 1.0)

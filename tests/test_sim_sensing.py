@@ -77,7 +77,8 @@ def test_noise_and_dropout():
     assert abs(kept.std().item() - 0.01) < 0.002 and abs(kept.mean().item() - 1.0) < 0.002
 
 
-def test_wall_index_matches_the_full_cast_on_the_testbed(rng):
+@pytest.mark.parametrize("per_beam", [False, True], ids=["every-beam", "per-beam"])
+def test_wall_index_matches_the_full_cast_on_the_testbed(rng, per_beam):
     scenario = testbed_scenario.Testbed()
     track = scenario.routes[0]
     walls = scenario_walls(scenario)
@@ -91,7 +92,8 @@ def test_wall_index_matches_the_full_cast_on_the_testbed(rng):
     routes = RouteMap(scenario, torch.device("cpu"))
     route = torch.zeros(n, dtype=torch.long)
     x, y, heading = routes.pose(torch.stack([s, d, e, s * 0, s * 0], -1), route)
-    culled = true_ranges(x[None], y[None], heading[None], tuple(c[None] for c in index.candidates(s, route)),
+    candidates = index.beam_candidates if per_beam else index.candidates
+    culled = true_ranges(x[None], y[None], heading[None], tuple(c[None] for c in candidates(s, route)),
                          torch.zeros(1, n, 0, dtype=torch.long), None, None, mounts, 3)[0]
     full = full_ranges(x, y, heading, walls, mounts, 3)
     agree = (culled - full).abs() < 1e-4

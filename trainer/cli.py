@@ -182,7 +182,7 @@ CSV_FIELDS = ("iteration", "global_step", "wall_s", "episode_return", "episodes"
               "eval_return", "eval_collision_free")
 
 
-RESUMABLE_CHANGES = ("total_env_steps", "torch_threads")
+RESUMABLE_CHANGES = ("total_env_steps", "torch_threads", "compile_sim")
 """Settings a resumed run may change (a larger budget continues training)."""
 
 

@@ -213,6 +213,9 @@ class Args:
     """torch intra-op threads (0: torch's default)"""
     device: str = "cpu"
     """torch device"""
+    compile_sim: bool = False
+    """torch.compile the simulator's ray casts (truth, association, sigma points): steps about 1.5x faster after
+    about 30 s of compiling, equal to eager within float rounding (falls back to eager if compiling fails)"""
 
     def __post_init__(self) -> None:
         self.log_std_bounds = tuple(float(x) for x in self.log_std_bounds)
@@ -280,7 +283,7 @@ def make_env(args: Args) -> VecEnv:
     if args.num_agents is not None:
         kwargs["num_agents"] = args.num_agents
     config = SimConfig(num_envs=args.num_envs, belief=not args.no_belief, dgc=not args.no_dgc, seed=args.seed,
-                       device=args.device, reward_overrides=dict(args.reward_weights))
+                       device=args.device, reward_overrides=dict(args.reward_weights), compile=args.compile_sim)
     return FleetEnv(args.scenario, config, **kwargs)
 
 

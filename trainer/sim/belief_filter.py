@@ -74,23 +74,30 @@ def _beam_rays(z_g: torch.Tensor, routes: RouteMap, mounts, rays_per_beam: int):
 
 
 def associate(mean: torch.Tensor, routes: RouteMap, route: torch.Tensor, segments: tuple[torch.Tensor, ...],
-              mounts, rays_per_beam: int, per_ray: int = ASSOCIATED_PER_RAY):
-    """Data association at the mean: the segment each ray hits and its neighbours, from candidates [E, N, M].
+              mounts, rays_per_beam: int, per_ray: int = ASSOCIATED_PER_RAY, walls: int | None = None):
+    """Data association at the mean: the segment each ray hits and its neighbours, from candidates [E, N, M]
+    (or per beam [E, N, B, M], `sensing.WallIndex.beam_candidates`).
 
-    Returns the associated segments (x1, y1, x2, y2) [E, N, B, R, per_ray] and hit [E, N, B, R, per_ray]
-    (False: the ray hits nothing in range at the mean).
+    Returns the associated segments (x1, y1, x2, y2) [E, N, B, R, per_ray], hit [E, N, B, R, per_ray]
+    (False: the ray hits nothing in range at the mean) and, with `walls` (how many of the candidates are walls,
+    the rest being cars), the ranges [E, N, B] at the mean against those walls alone (None without).
     Candidates are sorted by wall index, so the neighbours of the hit in the list are the adjacent pieces
     of the same polyline wall (or edges of the same car box): a sigma point's ray may move on to them.
     """
     ox, oy, dx, dy = _beam_rays(routes.global_z(mean, route), routes, mounts, rays_per_beam)
-    x1, y1, x2, y2 = (s[..., None, None, :] for s in segments)  # [E, N, 1, 1, M]
+    per_beam = segments[0].dim() == mean.dim() + 1
+    x1, y1, x2, y2 = (s.unsqueeze(-2) if per_beam else s[..., None, None, :] for s in segments)  # [E, N, B|1, 1, M]
     dist = sensors.ray_segment_distance(ox.unsqueeze(-1), oy.unsqueeze(-1), dx.unsqueeze(-1), dy.unsqueeze(-1),
                                         x1, y1, x2, y2, 1.0e9)
     best, nearest = dist.min(dim=-1, keepdim=True)
     spread = torch.arange(per_ray, device=mean.device) - per_ray // 2
     idx = (nearest + spread).clamp(0, dist.shape[-1] - 1)
-    seg = tuple(s[..., None, None, :].expand(*dist.shape).gather(-1, idx) for s in segments)
-    return seg, (best <= sensors.ULTRASONIC_MAX_M + 1.0).expand(*idx.shape)
+    seg = tuple(s.expand(*dist.shape).gather(-1, idx) for s in (x1, y1, x2, y2))
+    wall_ranges = None
+    if walls is not None:
+        wall_ranges = torch.clamp(dist[..., :walls].amin(-1).amin(-1), sensors.ULTRASONIC_MIN_M,
+                                  sensors.ULTRASONIC_MAX_M)
+    return seg, (best <= sensors.ULTRASONIC_MAX_M + 1.0).expand(*idx.shape), wall_ranges
 
 
 def associated_ranges(pts_g: torch.Tensor, arrays, seg: tuple[torch.Tensor, ...], miss: torch.Tensor, mounts,

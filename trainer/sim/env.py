@@ -59,6 +59,7 @@ from marlcc.trainer.sim.sensing import (
     scenario_walls,
     true_ranges,
 )
+from marlcc.trainer.sim.stages import StageTimes, untimed
 
 STATE_FEATURES = 9
 """Per-agent entries of the critic's global state (see `FleetEnv.global_state`)."""
@@ -201,6 +202,8 @@ class FleetEnv:
         self._associate = _maybe_compiled(bf.associate, cfg.compile)
         self._sigma_ranges = _maybe_compiled(bf.associated_ranges, cfg.compile)
         self.tick = 0
+        self.stage_times: StageTimes | None = None
+        """Set to a `StageTimes` to time the stages of `step` (profiling; None: untimed)."""
         self.reset(cfg.seed)
 
     # ---------------------------------------------------------------- reset
@@ -294,15 +297,21 @@ class FleetEnv:
             reach |= frontier > 0
         return reach
 
+    def _stage(self, name: str):
+        return (self.stage_times or untimed)(name)
+
     def step(self, actions: torch.Tensor) -> StepResult:
         st, sc = self.state, self.scenario
         self._check_actions(actions)
-        nu, u = self._commands(actions)
-        z_next = advance(st.z, st.route, u, self.params, self.routes, sc.dt_s, sc.substeps)
-        reward, ev = step_rewards(st.z, z_next, st.accel, st.route, self.ctx, self.routes, self.consts,
-                                  self.weights)
-        team = reward.mean(-1)
-        info = self._info(ev)
+        with self._stage("commands"):
+            nu, u = self._commands(actions)
+        with self._stage("dynamics"):
+            z_next = advance(st.z, st.route, u, self.params, self.routes, sc.dt_s, sc.substeps)
+        with self._stage("rewards"):
+            reward, ev = step_rewards(st.z, z_next, st.accel, st.route, self.ctx, self.routes, self.consts,
+                                      self.weights)
+            team = reward.mean(-1)
+            info = self._info(ev)
         st.z, st.accel, st.nu, st.u = z_next, ev["accel"], nu, u
         st.t += 1
         st.ep_return += team
@@ -323,9 +332,13 @@ class FleetEnv:
         info["final_return"] = torch.where(done, st.ep_return, torch.zeros_like(team))
         info["final_length"] = torch.where(done, st.t.float(), torch.zeros_like(team))
         info["final_collisions"] = torch.where(done, st.ep_collisions, torch.zeros_like(team))
-        self._reset_envs(done)
-        self._after_state_change()
-        return StepResult(self._observe(), self.global_state(), reward, team, done, info)
+        with self._stage("resets"):
+            self._reset_envs(done)
+        with self._stage("context"):
+            self._after_state_change()
+        with self._stage("observations"):
+            obs, state = self._observe(), self.global_state()
+        return StepResult(obs, state, reward, team, done, info)
 
     def coalition_values(self, actions: torch.Tensor, coalitions: torch.Tensor) -> torch.Tensor:
         """[E, C] team reward of the step had only each coalition's members taken `actions` (no state change)."""
@@ -437,26 +450,37 @@ class FleetEnv:
                           cfg.sensors)
         range_due = self.tick % self.range_period == 0
         if range_due:
-            x, y, heading = self.routes.pose(st.z, st.route)
-            near, _ = nearest(x, y, min(cfg.sensors.near_cars, n - 1))
-            clean = self._true_ranges(x, y, heading, self.wall_index.candidates(st.z[..., 0], st.route), near,
-                                self.params.length_m, self.params.width_m, self.mounts, cfg.sensors.rays_per_beam)
-            dropped = torch.rand(clean.shape, generator=self.gen, **f32) < cfg.sensors.range_dropout
-            noise = torch.randn(clean.shape, generator=self.gen, **f32) * st.noise_scale.unsqueeze(-1)
-            reading = noisy_ranges(clean, noise, dropped, cfg.sensors.range_noise_m)
-            front_old = st.ranges[..., observe.FRONT]
-            front_new = reading[..., observe.FRONT]
-            both = (front_old < ULTRASONIC_MAX_M) & (front_new < ULTRASONIC_MAX_M)
-            period = self.range_period * sc.dt_s
-            st.range_closing = torch.where(both, (front_old - front_new) / period, torch.zeros_like(front_new))
-            st.ranges = reading
-        comms.receive(self.comm_state, now, self._slot_order())
-        view = observe.neighbour_view(self.comm_state.held_msg, self.comm_state.held_stamp, now, cfg.belief)
+            with self._stage("sensing_ranges"):
+                self._sense_ranges()
+        with self._stage("comms_receive"):
+            comms.receive(self.comm_state, now, self._slot_order())
+            view = observe.neighbour_view(self.comm_state.held_msg, self.comm_state.held_stamp, now, cfg.belief)
         if cfg.belief:
             self._filter(imu, range_due, view)
         else:
-            self._dead_reckon(imu)
-        self._broadcast(now)
+            with self._stage("dead_reckoning"):
+                self._dead_reckon(imu)
+        with self._stage("comms_send"):
+            self._broadcast(now)
+
+    def _sense_ranges(self) -> None:
+        """The ultrasonic readings of this range tick: the truth cast, noise, dropouts, the front closing rate."""
+        st, sc, cfg = self.state, self.scenario, self.config
+        f32 = {"dtype": torch.float32, "device": self.device}
+        n = self.num_agents
+        x, y, heading = self.routes.pose(st.z, st.route)
+        near, _ = nearest(x, y, min(cfg.sensors.near_cars, n - 1))
+        clean = self._true_ranges(x, y, heading, self.wall_index.beam_candidates(st.z[..., 0], st.route), near,
+                                  self.params.length_m, self.params.width_m, self.mounts, cfg.sensors.rays_per_beam)
+        dropped = torch.rand(clean.shape, generator=self.gen, **f32) < cfg.sensors.range_dropout
+        noise = torch.randn(clean.shape, generator=self.gen, **f32) * st.noise_scale.unsqueeze(-1)
+        reading = noisy_ranges(clean, noise, dropped, cfg.sensors.range_noise_m)
+        front_old = st.ranges[..., observe.FRONT]
+        front_new = reading[..., observe.FRONT]
+        both = (front_old < ULTRASONIC_MAX_M) & (front_new < ULTRASONIC_MAX_M)
+        period = self.range_period * sc.dt_s
+        st.range_closing = torch.where(both, (front_old - front_new) / period, torch.zeros_like(front_new))
+        st.ranges = reading
 
     def _filter(self, imu: torch.Tensor, range_due: bool, view: observe.View) -> None:
         """The car's filter steps (`vehicle.brain`): predict, the IMU, then the ranges against the walls and the
@@ -464,35 +488,45 @@ class FleetEnv:
         would see (it measures that car: the own pose comes from the own sensors)."""
         st, sc = self.state, self.scenario
         lap = self.routes.lap_m
-        b = bf.predict(bf.Belief(st.mean, st.cov), st.u, sc.dt_s, self.nominal, self.routes, st.route)
-        b, _ = bf.update(b, imu, bf.imu_model(st.u, self.nominal), bf.imu_variance(NOISE, imu.device), lap)
+        with self._stage("filter_predict"):
+            b = bf.predict(bf.Belief(st.mean, st.cov), st.u, sc.dt_s, self.nominal, self.routes, st.route)
+        with self._stage("filter_imu"):
+            b, _ = bf.update(b, imu, bf.imu_model(st.u, self.nominal), bf.imu_variance(NOISE, imu.device), lap)
         if range_due:
-            walls = self.wall_index.candidates(b.mean[..., 0], st.route)
-            rays = self.config.sensors.rays_per_beam
-            segs = walls
-            if self.config.sensors.near_cars > 0:
+            b = self._range_update(b, view)
+        st.mean, st.cov = b.mean, b.cov
+
+    def _range_update(self, b: bf.Belief, view: observe.View) -> bf.Belief:
+        """The range beams' update of belief b (see `_filter`)."""
+        st, sc, cfg = self.state, self.scenario, self.config
+        rays, exact = cfg.sensors.rays_per_beam, cfg.exact_range_model
+        with self._stage("association"):
+            index = self.wall_index
+            walls = (index.candidates if exact else index.beam_candidates)(b.mean[..., 0], st.route)
+            segs = walls  # [E, N, K] (every beam's) or [E, N, B, K_b] (per beam)
+            if cfg.sensors.near_cars > 0:
                 cars = self._known_car_edges(b.mean, st.route, view)
-                segs = tuple(torch.cat([w, c], dim=-1) for w, c in zip(walls, cars, strict=True))
-            if self.config.exact_range_model:
-                hx = bf.full_range_model(self.routes, st.route, segs, self.mounts, rays)
-            else:
-                assoc, hit = self._associate(b.mean, self.routes, st.route, segs, self.mounts, rays)
-                hx = bf.range_model(self.routes, st.route, assoc, hit, self.mounts, rays, self._sigma_ranges)
-            front_mount = (self.mounts[observe.FRONT],)
-            wall_assoc, wall_hit = self._associate(b.mean, self.routes, st.route, walls, front_mount, rays)
-            walls_only = bf.range_model(self.routes, st.route, wall_assoc, wall_hit, front_mount, rays)
-            st.wall_front = walls_only(b.mean.unsqueeze(-2))[..., 0, 0]
+                segs = tuple(torch.cat([w, c.unsqueeze(-2).expand(*w.shape[:-1], c.shape[-1]) if w.dim() > c.dim()
+                                        else c], dim=-1) for w, c in zip(walls, cars, strict=True))
+            assoc, hit, wall_ranges = self._associate(b.mean, self.routes, st.route, segs, self.mounts, rays,
+                                                      walls=walls[0].shape[-1])
+            st.wall_front = wall_ranges[..., observe.FRONT]  # what the front beam would see were no car there
             lane_s = self.routes.lane_s(b.mean[..., 0], st.route)
             _, present, centre = leaders(lane_s, self.routes.lane[st.route],
                                          self.routes.lane_s(view.mean[..., 0], view.route),
                                          self.routes.lane[view.route], view.valid, self.routes)
             on_car = present & (centre - sc.vehicle.length_m < st.wall_front)
+        with self._stage("filter_ranges"):
+            if exact:
+                hx = bf.full_range_model(self.routes, st.route, segs, self.mounts, rays)
+            else:
+                hx = bf.range_model(self.routes, st.route, assoc, hit, self.mounts, rays, self._sigma_ranges)
             valid = torch.ones_like(st.ranges, dtype=torch.bool)
             valid[..., observe.FRONT] = ~on_car
             rvar = torch.full_like(st.ranges, self.range_var)
-            b, _ = bf.update(b, st.ranges, hx, rvar, lap, valid=valid, per_component_gate=True,
+            b, _ = bf.update(b, st.ranges, hx, rvar, self.routes.lap_m, valid=valid, per_component_gate=True,
                              max_spread=AMBIGUOUS_RANGE_STD_M)
-        st.mean, st.cov = b.mean, b.cov
+        return b
 
     def _known_car_edges(self, mean: torch.Tensor, route: torch.Tensor, view: observe.View):
         """Footprint edges [E, N, 4K] of the K nearest cars known from messages (`shared.estimation`)."""

@@ -126,21 +126,21 @@ class WallIndex:
         if key not in _TABLES:
             fan = np.linspace(-1.5, 1.5, 7) * sensors.ULTRASONIC_BEAM_HALF_ANGLE_RAD
             _TABLES[key] = [self._route_table(track, walls, mounts, fan) for track in scenario.routes]
-        tables = _TABLES[key]
+        tables = _TABLES[key]  # [route][bin][beam] -> wall indices
         self.bins = torch.tensor([len(t) for t in tables], device=device)
-        width = max(len(c) for t in tables for c in t)
-        padded = np.vstack([walls, np.array(FAR_SEGMENT)[None, :]])
         far = len(walls)
-        index = np.full((len(tables), int(self.bins.max()), width), far, dtype=np.int64)
-        for r, table in enumerate(tables):
-            for b, cand in enumerate(table):
-                index[r, b, :len(cand)] = cand
-        self.index = torch.as_tensor(index, device=device)  # [R, bins, K]
+        union = [[np.unique(np.concatenate(beams)) for beams in table] for table in tables]
+        self.index = torch.as_tensor(_padded(union, far), device=device)  # [R, bins, K]
+        self.beam_index = torch.as_tensor(_padded(tables, far), device=device)  # [R, bins, B, K_b]
+        padded = np.vstack([walls, np.array(FAR_SEGMENT)[None, :]])
         self.segments = torch.as_tensor(padded, dtype=torch.float32, device=device)  # [M + 1, 4]
-        self.width = width
+        self._columns = tuple(self.segments[:, k].contiguous() for k in range(4))  # x1, y1, x2, y2 [M + 1]
+        self.width = self.index.shape[-1]
+        self.beam_width = self.beam_index.shape[-1]
 
-    def _route_table(self, track: Track, walls: np.ndarray, mounts, fan: np.ndarray) -> list[np.ndarray]:
-        """Per bin: the walls hit by 7 rays per beam from a 3 x 3 x 3 grid of poses (s, d, e_psi) in the bin."""
+    def _route_table(self, track: Track, walls: np.ndarray, mounts, fan: np.ndarray) -> list[list[np.ndarray]]:
+        """Per bin and beam: the walls the beam hits with 7 rays across 1.5 times its cone from a 3 x 3 x 3 grid
+        of poses (s, d, e_psi) in the bin, and their neighbours along the wall."""
         count = int(math.ceil(track.length_m / self.bin_m))
         hw = track.half_width_m
         grid = np.array(np.meshgrid(np.arange(count), np.array([0.0, 0.5, 1.0]), np.array([-0.6, 0.0, 0.6]) * hw,
@@ -148,35 +148,65 @@ class WallIndex:
         b_g, frac, d_g, e_g = (g.reshape(count, -1) for g in grid)
         x, y, centre = track.to_world(((b_g + frac) * self.bin_m).ravel(), d_g.ravel())
         ox, oy, ang = sensors.beam_origins(x, y, centre + e_g.ravel(), mounts)  # [P, B]
-        ang = (ang[..., None] + fan).reshape(count, -1)
-        ox = np.repeat(ox, len(fan), axis=-1).reshape(count, -1)
-        oy = np.repeat(oy, len(fan), axis=-1).reshape(count, -1)
-        hits = np.concatenate([_hit_indices(walls, ox[c], oy[c], ang[c])[None] for c in range(count)])
+        poses = ox.shape[0] // count
+        shape = (count, poses, len(mounts), len(fan))
+        ang = np.broadcast_to(ang[..., None] + fan, (*ox.shape, len(fan))).reshape(shape)
+        ox = np.broadcast_to(ox[..., None], (*ox.shape, len(fan))).reshape(shape)
+        oy = np.broadcast_to(oy[..., None], (*oy.shape, len(fan))).reshape(shape)
         table = []
-        for row in hits:
-            row = np.unique(row[row >= 0])
-            table.append(np.unique(np.clip(np.concatenate([row - 1, row, row + 1]), 0, len(walls) - 1)))
+        for c in range(count):
+            hits = _hit_indices(walls, ox[c].ravel(), oy[c].ravel(), ang[c].ravel()).reshape(poses, len(mounts), -1)
+            beams = []
+            for b in range(len(mounts)):
+                row = np.unique(hits[:, b][hits[:, b] >= 0])
+                beams.append(np.unique(np.clip(np.concatenate([row - 1, row, row + 1]), 0, len(walls) - 1)))
+            table.append(beams)
         return table
 
     def candidates(self, s: torch.Tensor, route: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """Wall segments (x1, y1, x2, y2) each [..., K] for cars at along-route s on route."""
+        """Wall segments (x1, y1, x2, y2) each [..., K] any beam may see, for cars at along-route s on route."""
+        idx = self.index[route, self._bin(s, route)]  # [..., K]
+        return tuple(c[idx] for c in self._columns)
+
+    def beam_candidates(self, s: torch.Tensor, route: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Wall segments (x1, y1, x2, y2) each [..., B, K_b]: per beam, the ones it may see (about half of
+        `candidates` on the testbed, so half the ray cast)."""
+        idx = self.beam_index[route, self._bin(s, route)]  # [..., B, K_b]
+        return tuple(c[idx] for c in self._columns)
+
+    def _bin(self, s: torch.Tensor, route: torch.Tensor) -> torch.Tensor:
         b = torch.clamp(torch.floor(s / self.bin_m).long(), min=0)
-        b = torch.minimum(b, self.bins[route] - 1)
-        seg = self.segments[self.index[route, b]]  # [..., K, 4]
-        return seg[..., 0], seg[..., 1], seg[..., 2], seg[..., 3]
+        return torch.minimum(b, self.bins[route] - 1)
+
+
+def _padded(rows: list, fill: int) -> np.ndarray:
+    """route -> bin -> index array (or -> beam -> index array) as one array [R, bins(, B), K], padded with fill."""
+    per_beam = not isinstance(rows[0][0], np.ndarray)
+    cells = [(r, b, k, a) for r, table in enumerate(rows) for b, cell in enumerate(table)
+             for k, a in enumerate(cell if per_beam else [cell])]
+    shape = (len(rows), max(len(t) for t in rows), *((len(rows[0][0]),) if per_beam else ()),
+             max(len(a) for *_, a in cells))
+    out = np.full(shape, fill, dtype=np.int64)
+    for r, b, k, a in cells:
+        out[(r, b, k) if per_beam else (r, b)][:len(a)] = a
+    return out
 
 
 def true_ranges(x: torch.Tensor, y: torch.Tensor, heading: torch.Tensor, walls: tuple[torch.Tensor, ...],
                 near: torch.Tensor, length_m: torch.Tensor, width_m: torch.Tensor,
                 mounts: tuple[sensors.Mount, ...], rays_per_beam: int) -> torch.Tensor:
-    """Noise-free ranges [E, N, B] against the candidate walls and the footprints of the `near` cars [E, N, K]."""
+    """Noise-free ranges [E, N, B] against the candidate walls ([E, N, K], or per beam [E, N, B, K_b] from
+    `WallIndex.beam_candidates`) and the footprints of the `near` cars [E, N, K]."""
     ox, oy, ang = sensors.beam_origins(x, y, heading, mounts)
+    per_beam = walls[0].dim() == x.dim() + 2
     segs = walls
     if near.shape[-1] > 0:
         cars = sensors.box_edges(*(gather_agents(t, near) for t in (x, y, heading, length_m, width_m)))
         cars = tuple(c.reshape(*c.shape[:-2], -1) for c in cars)  # [E, N, 4K]
+        if per_beam:
+            cars = tuple(c.unsqueeze(-2).expand(*w.shape[:-1], c.shape[-1]) for w, c in zip(walls, cars, strict=True))
         segs = tuple(torch.cat([w, c], dim=-1) for w, c in zip(walls, cars, strict=True))
-    return sensors.cast_ranges(ox, oy, ang, segs, rays_per_beam)
+    return sensors.cast_ranges(ox, oy, ang, segs, rays_per_beam, per_beam=per_beam)
 
 
 def full_ranges(x, y, heading, walls: np.ndarray, mounts, rays_per_beam: int) -> torch.Tensor:

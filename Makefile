@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet torch==2.13.0
-	$(BIN)/python -m pip install --quiet -e '.[train,dev,ecosystem]'
+	$(BIN)/python -m pip install --quiet -e '.[train,dev,ecosystem,judge]'
 	touch $@
 
 setup: $(STAMP)

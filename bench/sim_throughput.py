@@ -28,6 +28,8 @@ from marlcc.trainer.sim.stages import StageTimes
 GRID = ("testbed:64x5", "testbed:64x10", "testbed:256x5", "testbed:256x10", "testbed:1024x5", "testbed:1024x10",
         "ring:64x20", "ring:256x20", "ring:64x100")
 TARGET = ("testbed", 256, 10)
+VMAS_MAX_AGENTS = 20
+"""VMAS navigation cannot place more agents in its world without overlap (it retries its spawn without end)."""
 RING_M_PER_CAR = 230.0 / 22
 
 
@@ -110,9 +112,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'impl':<18} {'scenario':<8} {'envs':>5} {'agents':>6} {'agent-steps/s':>14} {'ms/step':>9}")
     for scenario, envs, agents in args.grid:
         for compiled in (False, True) if args.compile else (False,):
+            torch._dynamo.reset()  # a fresh compile per point (static shapes; the recompile limit is 8)
             sec, stages = ours(scenario, envs, agents, args.steps, compiled, args.stages)
             add("marlcc-compiled" if compiled else "marlcc", scenario, envs, agents, sec, stages)
-        if not args.no_vmas:
+        if not args.no_vmas and agents <= VMAS_MAX_AGENTS:
             add("vmas-navigation", "-", envs, agents, vmas_navigation(envs, agents, args.steps), {})
     if args.json:
         with open(args.json, "w") as fh:

@@ -3,6 +3,7 @@
     marlcc-train train --scenario testbed --algorithm marlcc --seed 1 --budget 2000000
     marlcc-train evaluate --checkpoint runs/testbed_marlcc_s1/checkpoint.pt --episodes 20
     marlcc-train evaluate --controller cacc --scenario testbed
+    marlcc-train evaluate --sumo --onnx models/ring.onnx --episodes 5 --plot sumo_ring.png
     marlcc-train plot runs/*/progress.csv --out curves.png
     marlcc-train export --checkpoint runs/testbed_marlcc_s1/checkpoint.pt --out models/testbed.onnx
     marlcc-train baseline --library benchmarl --algorithm mappo --scenario testbed --budget 200000
@@ -146,6 +147,15 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--env", dest="env_kwargs", action="append", default=[], metavar="KEY=JSON",
                     help="scenario keyword, e.g. --env horizon_s=20 (repeatable)")
     ev.add_argument("--json", type=pathlib.Path, help="write per-episode and aggregated metrics here")
+    ev.add_argument("--sumo", action="store_true",
+                    help="judge in SUMO instead (ring scenario): the ONNX policy (and/or --controller cacc) against "
+                         "SUMO's IDM and CACC on the same network and cars, --episodes seeds from --seed "
+                         "(trainer/sumo_judge.py; needs the judge extra: eclipse-sumo, libsumo)")
+    ev.add_argument("--sumo-controllers", nargs="+", default=None, metavar="NAME",
+                    help="SUMO judge: which of policy, cacc, sumo-idm, sumo-cacc (default: all that apply)")
+    ev.add_argument("--sumo-seconds", type=float, default=60.0, help="SUMO judge: seconds per run (default 60)")
+    ev.add_argument("--plot", type=pathlib.Path, default=None,
+                    help="SUMO judge: PNG of the mean speed and the speed spread over time (first seed)")
 
     pl = sub.add_parser("plot", help=COMMANDS["plot"])
     pl.add_argument("csv", nargs="+", type=pathlib.Path, help="progress.csv files (seeds of one label are pooled)")
@@ -338,8 +348,18 @@ def cmd_evaluate(ns: argparse.Namespace) -> int:
     from marlcc.trainer import evaluate
 
     ns.env_kwargs = _parse_env_kwargs(ns.env_kwargs)
-    report = evaluate.evaluate_cli(ns)
-    print(evaluate.format_report(report))
+    if ns.sumo:
+        from marlcc.trainer import sumo_judge
+
+        try:
+            report = sumo_judge.judge_cli(ns)
+        except sumo_judge.SumoError as err:
+            print(f"marlcc-train evaluate --sumo: {err}", file=sys.stderr)
+            return 2
+        print(report["table"])
+    else:
+        report = evaluate.evaluate_cli(ns)
+        print(evaluate.format_report(report))
     if ns.json:
         ns.json.parent.mkdir(parents=True, exist_ok=True)
         ns.json.write_text(json.dumps(report, indent=2))

@@ -114,20 +114,18 @@ def associated_ranges(pts_g: torch.Tensor, arrays, seg: tuple[torch.Tensor, ...]
 
 
 def range_model(routes: RouteMap, route: torch.Tensor, assoc: tuple[torch.Tensor, ...], hit: torch.Tensor,
-                mounts, rays_per_beam: int, ranges_fn: Callable = associated_ranges
-                ) -> Callable[[torch.Tensor], torch.Tensor]:
+                mounts, rays_per_beam: int) -> Callable[[torch.Tensor], torch.Tensor]:
     """Expected ranges of sigma points [E, N, 11, 5]: each ray against its associated segments only.
 
     This is `shared.estimation.hx_ranges` restricted to the walls/cars seen at the mean (the same ray
     geometry, `shared.sensors.ray_segment_distance`, the same cone, limits and nearest-ray rule),
     which keeps the cost at a few segments per ray and sigma point instead of every candidate.
-    `ranges_fn` is `associated_ranges` or a compiled copy of it.
     """
     seg = tuple(s.unsqueeze(-4) for s in assoc)  # [E, N, 1, B, R, K]
     miss = ~hit.unsqueeze(-4)
 
     def hx(pts: torch.Tensor) -> torch.Tensor:
-        return ranges_fn(_to_global(pts, routes, route), routes.arrays, seg, miss, mounts, rays_per_beam)
+        return associated_ranges(_to_global(pts, routes, route), routes.arrays, seg, miss, mounts, rays_per_beam)
 
     return hx
 

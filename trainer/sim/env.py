@@ -99,7 +99,8 @@ class SimConfig:
     """Human-driven cars carry a V2V beacon (their position is broadcast; they still drive by IDM). False: they
     are silent and the connected cars know of them only through their range finders."""
     compile: bool = False
-    """torch.compile the ray casts (truth and the filter's data association); eager if compiling fails."""
+    """torch.compile the ray casts (truth, the filter's data association) and the filter's predict and update
+    steps (the range model traced into the update); eager if compiling fails."""
     seed: int = 0
     device: str = "cpu"
 
@@ -200,7 +201,8 @@ class FleetEnv:
         self.range_var = (NOISE.range_std_m ** 2)
         self._true_ranges = _maybe_compiled(true_ranges, cfg.compile)
         self._associate = _maybe_compiled(bf.associate, cfg.compile)
-        self._sigma_ranges = _maybe_compiled(bf.associated_ranges, cfg.compile)
+        self._predict = _maybe_compiled(bf.predict, cfg.compile)
+        self._update = _maybe_compiled(bf.update, cfg.compile)  # with the range model traced into it
         self.tick = 0
         self.stage_times: StageTimes | None = None
         """Set to a `StageTimes` to time the stages of `step` (profiling; None: untimed)."""
@@ -489,9 +491,9 @@ class FleetEnv:
         st, sc = self.state, self.scenario
         lap = self.routes.lap_m
         with self._stage("filter_predict"):
-            b = bf.predict(bf.Belief(st.mean, st.cov), st.u, sc.dt_s, self.nominal, self.routes, st.route)
+            b = self._predict(bf.Belief(st.mean, st.cov), st.u, sc.dt_s, self.nominal, self.routes, st.route)
         with self._stage("filter_imu"):
-            b, _ = bf.update(b, imu, bf.imu_model(st.u, self.nominal), bf.imu_variance(NOISE, imu.device), lap)
+            b, _ = self._update(b, imu, bf.imu_model(st.u, self.nominal), bf.imu_variance(NOISE, imu.device), lap)
         if range_due:
             b = self._range_update(b, view)
         st.mean, st.cov = b.mean, b.cov
@@ -520,12 +522,12 @@ class FleetEnv:
             if exact:
                 hx = bf.full_range_model(self.routes, st.route, segs, self.mounts, rays)
             else:
-                hx = bf.range_model(self.routes, st.route, assoc, hit, self.mounts, rays, self._sigma_ranges)
+                hx = bf.range_model(self.routes, st.route, assoc, hit, self.mounts, rays)
             valid = torch.ones_like(st.ranges, dtype=torch.bool)
             valid[..., observe.FRONT] = ~on_car
             rvar = torch.full_like(st.ranges, self.range_var)
-            b, _ = bf.update(b, st.ranges, hx, rvar, self.routes.lap_m, valid=valid, per_component_gate=True,
-                             max_spread=AMBIGUOUS_RANGE_STD_M)
+            b, _ = self._update(b, st.ranges, hx, rvar, self.routes.lap_m, valid=valid, per_component_gate=True,
+                                max_spread=AMBIGUOUS_RANGE_STD_M)
         return b
 
     def _known_car_edges(self, mean: torch.Tensor, route: torch.Tensor, view: observe.View):

@@ -199,8 +199,8 @@ class FleetEnv:
         self.range_period = max(1, int(round(1.0 / (cfg.sensors.range_rate_hz * sc.dt_s))))
         self.depth = self.comm.depth(sc.dt_s)
         self.range_var = (NOISE.range_std_m ** 2)
-        self._true_ranges = _maybe_compiled(true_ranges, cfg.compile)
-        self._associate = _maybe_compiled(bf.associate, cfg.compile)
+        self._clean_ranges = _maybe_compiled(self._clean_ranges_of, cfg.compile)
+        self._associate = _maybe_compiled(self._association_of, cfg.compile)
         self._predict = _maybe_compiled(bf.predict, cfg.compile)
         self._update = _maybe_compiled(bf.update, cfg.compile)  # with the range model traced into it
         self.tick = 0
@@ -469,11 +469,7 @@ class FleetEnv:
         """The ultrasonic readings of this range tick: the truth cast, noise, dropouts, the front closing rate."""
         st, sc, cfg = self.state, self.scenario, self.config
         f32 = {"dtype": torch.float32, "device": self.device}
-        n = self.num_agents
-        x, y, heading = self.routes.pose(st.z, st.route)
-        near, _ = nearest(x, y, min(cfg.sensors.near_cars, n - 1))
-        clean = self._true_ranges(x, y, heading, self.wall_index.beam_candidates(st.z[..., 0], st.route), near,
-                                  self.params.length_m, self.params.width_m, self.mounts, cfg.sensors.rays_per_beam)
+        clean = self._clean_ranges(st.z, st.route, self.params.length_m, self.params.width_m)
         dropped = torch.rand(clean.shape, generator=self.gen, **f32) < cfg.sensors.range_dropout
         noise = torch.randn(clean.shape, generator=self.gen, **f32) * st.noise_scale.unsqueeze(-1)
         reading = noisy_ranges(clean, noise, dropped, cfg.sensors.range_noise_m)
@@ -483,6 +479,37 @@ class FleetEnv:
         period = self.range_period * sc.dt_s
         st.range_closing = torch.where(both, (front_old - front_new) / period, torch.zeros_like(front_new))
         st.ranges = reading
+
+    def _clean_ranges_of(self, z: torch.Tensor, route: torch.Tensor, length_m: torch.Tensor,
+                         width_m: torch.Tensor) -> torch.Tensor:
+        """Noise-free ranges [E, N, B] of the true poses against each beam's candidate walls and the nearest cars
+        (one function, so that SimConfig.compile compiles the lookups with the cast)."""
+        x, y, heading = self.routes.pose(z, route)
+        near, _ = nearest(x, y, min(self.config.sensors.near_cars, self.num_agents - 1))
+        return true_ranges(x, y, heading, self.wall_index.beam_candidates(z[..., 0], route), near, length_m,
+                           width_m, self.mounts, self.config.sensors.rays_per_beam)
+
+    def _association_of(self, mean: torch.Tensor, route: torch.Tensor, view: observe.View):
+        """The range model's data association at the belief mean (`belief_filter.associate`) against the
+        candidate walls (per beam, or every beam's with `exact_range_model`) and the known cars' footprints.
+        Returns (segments, associated segments, hit, the front range the walls alone give, on_car: the believed
+        car ahead is nearer than those walls, so the front beam measures it)."""
+        cfg = self.config
+        index = self.wall_index
+        walls = (index.candidates if cfg.exact_range_model else index.beam_candidates)(mean[..., 0], route)
+        segs = walls  # [E, N, K] (every beam's) or [E, N, B, K_b] (per beam)
+        if cfg.sensors.near_cars > 0:
+            cars = self._known_car_edges(mean, route, view)
+            segs = tuple(torch.cat([w, c.unsqueeze(-2).expand(*w.shape[:-1], c.shape[-1]) if w.dim() > c.dim()
+                                    else c], dim=-1) for w, c in zip(walls, cars, strict=True))
+        assoc, hit, wall_ranges = bf.associate(mean, self.routes, route, segs, self.mounts,
+                                               cfg.sensors.rays_per_beam, walls=walls[0].shape[-1])
+        wall_front = wall_ranges[..., observe.FRONT]
+        routes = self.routes
+        _, present, centre = leaders(routes.lane_s(mean[..., 0], route), routes.lane[route],
+                                     routes.lane_s(view.mean[..., 0], view.route), routes.lane[view.route],
+                                     view.valid, routes)
+        return segs, assoc, hit, wall_front, present & (centre - self.scenario.vehicle.length_m < wall_front)
 
     def _filter(self, imu: torch.Tensor, range_due: bool, view: observe.View) -> None:
         """The car's filter steps (`vehicle.brain`): predict, the IMU, then the ranges against the walls and the
@@ -500,24 +527,10 @@ class FleetEnv:
 
     def _range_update(self, b: bf.Belief, view: observe.View) -> bf.Belief:
         """The range beams' update of belief b (see `_filter`)."""
-        st, sc, cfg = self.state, self.scenario, self.config
+        st, cfg = self.state, self.config
         rays, exact = cfg.sensors.rays_per_beam, cfg.exact_range_model
         with self._stage("association"):
-            index = self.wall_index
-            walls = (index.candidates if exact else index.beam_candidates)(b.mean[..., 0], st.route)
-            segs = walls  # [E, N, K] (every beam's) or [E, N, B, K_b] (per beam)
-            if cfg.sensors.near_cars > 0:
-                cars = self._known_car_edges(b.mean, st.route, view)
-                segs = tuple(torch.cat([w, c.unsqueeze(-2).expand(*w.shape[:-1], c.shape[-1]) if w.dim() > c.dim()
-                                        else c], dim=-1) for w, c in zip(walls, cars, strict=True))
-            assoc, hit, wall_ranges = self._associate(b.mean, self.routes, st.route, segs, self.mounts, rays,
-                                                      walls=walls[0].shape[-1])
-            st.wall_front = wall_ranges[..., observe.FRONT]  # what the front beam would see were no car there
-            lane_s = self.routes.lane_s(b.mean[..., 0], st.route)
-            _, present, centre = leaders(lane_s, self.routes.lane[st.route],
-                                         self.routes.lane_s(view.mean[..., 0], view.route),
-                                         self.routes.lane[view.route], view.valid, self.routes)
-            on_car = present & (centre - sc.vehicle.length_m < st.wall_front)
+            segs, assoc, hit, st.wall_front, on_car = self._associate(b.mean, st.route, view)
         with self._stage("filter_ranges"):
             if exact:
                 hx = bf.full_range_model(self.routes, st.route, segs, self.mounts, rays)

@@ -498,9 +498,9 @@ def test_cli_train_resume_export_evaluate(tmp_path, capsys):
     assert training["frames"] == 128 and training["algorithm"] == "marlcc" and training["credit"].startswith("shapley")
     report_path = tmp_path / "eval.json"
     assert cli.main(["evaluate", "--onnx", str(onnx_path), "--episodes", "2", "--num-envs", "2",
-                     "--env", "horizon_s=1.0", "--json", str(report_path)]) == 0
+                     "--env", "horizon_s=1.0", "--comm", "loss=0.2", "--json", str(report_path)]) == 0
     report = json.loads(report_path.read_text())
-    assert report["scenario"] == "testbed" and report["aggregate"]["episodes"] == 2
+    assert report["scenario"] == "testbed" and report["aggregate"]["episodes"] == 2 and report["comm"] == {"loss": 0.2}
     assert report["episodes"][0]["spacing_error_rms_m"] is not None
     assert "collision-free" in capsys.readouterr().out
 

@@ -176,3 +176,13 @@ def test_stage_times_add_up_to_the_step():
     times = env.stage_times
     assert times.calls["dynamics"] == 4 and times.calls["sensing_ranges"] == 2 and times.calls["association"] == 2
     assert times.per_step_ms(4)["dynamics"] == pytest.approx(1e3 * 1.0)
+
+
+def test_comm_overrides_replace_the_radio_and_unknown_names_are_refused():
+    env = FleetEnv("testbed", SimConfig(num_envs=2, seed=0, comm_overrides={"loss": 0.3, "delay_mean_s": 0.07}))
+    base = FleetEnv("testbed", SimConfig(num_envs=2, seed=0)).comm
+    assert env.comm.loss == 0.3 and env.comm.delay_mean_s == 0.07 and env.comm.range_m == base.range_m
+    with pytest.raises(ValueError, match="unknown radio settings \\['los'\\]"):
+        FleetEnv("testbed", SimConfig(num_envs=2, seed=0, comm_overrides={"los": 0.3}))
+    with pytest.raises(ValueError, match="loss must be in"):
+        FleetEnv("testbed", SimConfig(num_envs=2, seed=0, comm_overrides={"loss": 0.5}))

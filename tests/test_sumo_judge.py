@@ -13,7 +13,6 @@ from marlcc.trainer import sumo_judge as sj
 from marlcc.trainer.scenarios import registry
 
 
-
 def test_network_is_the_scenarios_ring():
     sc = registry.make("ring")
     lap = sc.routes[0].length_m

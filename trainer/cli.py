@@ -67,6 +67,10 @@ def _add_args_options(parser: argparse.ArgumentParser) -> None:
             parser.add_argument("--reward", dest="reward_weights", action="append", default=[], metavar="NAME=VALUE",
                                 help="reward weight override, e.g. --reward collision=50 (repeatable; "
                                      "trainer.sim.rewards.RewardWeights)")
+        elif f.name == "comm":
+            parser.add_argument("--comm", dest="comm", action="append", default=[], metavar="NAME=VALUE",
+                                help="radio override, e.g. --comm delay_mean_s=0.1 --comm loss=0.2 (repeatable; "
+                                     "trainer.sim.comms.CommConfig)")
         elif isinstance(default, bool) and f.name.startswith("no_"):  # ablation switches: --no-shapley, ...
             parser.add_argument(flag, dest=f.name, action="store_true", default=default, help=help_)
         elif isinstance(default, bool):
@@ -146,6 +150,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--no-dgc", action="store_true", help="evaluate with raw actions (no feedback linearization)")
     ev.add_argument("--env", dest="env_kwargs", action="append", default=[], metavar="KEY=JSON",
                     help="scenario keyword, e.g. --env horizon_s=20 (repeatable)")
+    ev.add_argument("--comm", action="append", default=[], metavar="NAME=VALUE",
+                    help="radio override at evaluation, e.g. --comm delay_mean_s=0.1 --comm loss=0.2 (repeatable; "
+                         "trainer.sim.comms.CommConfig)")
     ev.add_argument("--json", type=pathlib.Path, help="write per-episode and aggregated metrics here")
     ev.add_argument("--sumo", action="store_true",
                     help="judge in SUMO instead (ring scenario): the ONNX policy (and/or --controller cacc) against "
@@ -239,6 +246,7 @@ def cmd_train(ns: argparse.Namespace, out: TextIO = sys.stderr) -> int:
             raise SystemExit(f"marlcc-train: --track works with --scenario testbed, not {values.get('scenario')!r}")
         values["env_kwargs"]["track"] = ns.track
     values["reward_weights"] = _parse_env_kwargs(ns.reward_weights)
+    values["comm"] = _parse_env_kwargs(ns.comm)
     if values.get("total_env_steps") is None:
         values.pop("total_env_steps")
     args = ppo.Args(**values)
@@ -348,6 +356,7 @@ def cmd_evaluate(ns: argparse.Namespace) -> int:
     from marlcc.trainer import evaluate
 
     ns.env_kwargs = _parse_env_kwargs(ns.env_kwargs)
+    ns.comm = _parse_env_kwargs(ns.comm)
     if ns.sumo:
         from marlcc.trainer import sumo_judge
 

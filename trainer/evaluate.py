@@ -192,7 +192,7 @@ def evaluate_cli(ns: argparse.Namespace) -> dict[str, Any]:
         scenario, no_belief, no_dgc, source = ns.scenario or "testbed", ns.no_belief, ns.no_dgc, ns.controller
     args = ppo.Args(scenario=scenario, num_envs=ns.num_envs, num_steps=1, total_env_steps=ns.num_envs,
                     num_agents=ns.num_agents, seed=ns.seed, no_belief=no_belief, no_dgc=no_dgc,
-                    env_kwargs=ns.env_kwargs)
+                    env_kwargs=ns.env_kwargs, comm=getattr(ns, "comm", {}) or {})
     env = ppo.make_env(args)
     if ns.checkpoint is not None:
         policy = actor_policy(ppo.actor_from_checkpoint(ckpt), env.action_scale)
@@ -202,7 +202,7 @@ def evaluate_cli(ns: argparse.Namespace) -> dict[str, Any]:
         policy = controller_policy(env, ns.controller)
     episodes = run_episodes(env, policy, ns.episodes, ns.seed)
     return {"policy": source, "scenario": scenario, "seed": ns.seed, "no_belief": no_belief, "no_dgc": no_dgc,
-            "env_kwargs": ns.env_kwargs,
+            "env_kwargs": ns.env_kwargs, "comm": getattr(ns, "comm", {}) or {},
             "aggregate": aggregate(episodes), "episodes": episodes}
 
 

@@ -209,6 +209,8 @@ class Args:
     """extra keyword arguments of the scenario (e.g. packet_loss)"""
     reward_weights: dict[str, float] = field(default_factory=dict)
     """reward weight overrides of the simulator (trainer.sim.rewards.RewardWeights, e.g. collision=50)"""
+    comm: dict[str, float] = field(default_factory=dict)
+    """radio overrides of the simulator (trainer.sim.comms.CommConfig, e.g. delay_mean_s=0.1 loss=0.2)"""
     torch_threads: int = 0
     """torch intra-op threads (0: torch's default)"""
     device: str = "cpu"
@@ -283,7 +285,8 @@ def make_env(args: Args) -> VecEnv:
     if args.num_agents is not None:
         kwargs["num_agents"] = args.num_agents
     config = SimConfig(num_envs=args.num_envs, belief=not args.no_belief, dgc=not args.no_dgc, seed=args.seed,
-                       device=args.device, reward_overrides=dict(args.reward_weights), compile=args.compile_sim)
+                       device=args.device, reward_overrides=dict(args.reward_weights), compile=args.compile_sim,
+                       comm_overrides=dict(args.comm))
     return FleetEnv(args.scenario, config, **kwargs)
 
 

@@ -85,6 +85,9 @@ class SimConfig:
     sensors: SensorConfig = field(default_factory=SensorConfig)
     comm: comms.CommConfig | None = None
     """None: CommConfig with the scenario's radio range."""
+    comm_overrides: dict[str, float] = field(default_factory=dict)
+    """CommConfig fields replaced on top of `comm` (e.g. {"delay_mean_s": 0.1, "loss": 0.2}); unknown names are
+    errors."""
     rewards: RewardWeights | None = None
     """None: RewardWeights with the scenario's spacing mode."""
     reward_overrides: dict[str, float] = field(default_factory=dict)
@@ -170,6 +173,11 @@ class FleetEnv:
         self.obs_dim, self.action_dim = LAYOUT.size, 2
         self.state_dim = STATE_FEATURES * self.num_agents + 1
         self.comm = cfg.comm or comms.CommConfig(range_m=sc.comm_range_m)
+        unknown_comm = set(cfg.comm_overrides) - {f.name for f in dataclasses.fields(comms.CommConfig)}
+        if unknown_comm:
+            raise ValueError(f"unknown radio settings {sorted(unknown_comm)}; known: "
+                             f"{[f.name for f in dataclasses.fields(comms.CommConfig)]}")
+        self.comm = dataclasses.replace(self.comm, **cfg.comm_overrides)
         self.comm.validate()
         self.weights = cfg.rewards or RewardWeights(two_sided_spacing=sc.two_sided_spacing)
         unknown = set(cfg.reward_overrides) - {f.name for f in dataclasses.fields(RewardWeights)}

@@ -102,8 +102,8 @@ class SimConfig:
     """Human-driven cars carry a V2V beacon (their position is broadcast; they still drive by IDM). False: they
     are silent and the connected cars know of them only through their range finders."""
     compile: bool = False
-    """torch.compile the ray casts (truth, the filter's data association) and the filter's predict and update
-    steps (the range model traced into the update); eager if compiling fails."""
+    """torch.compile the ray casts (truth, the filter's data association), the filter's predict and update
+    steps (the range model traced into the update) and the observations; eager if compiling fails."""
     seed: int = 0
     device: str = "cpu"
 
@@ -211,6 +211,7 @@ class FleetEnv:
         self._associate = _maybe_compiled(self._association_of, cfg.compile)
         self._predict = _maybe_compiled(bf.predict, cfg.compile)
         self._update = _maybe_compiled(bf.update, cfg.compile)  # with the range model traced into it
+        self._build_obs = _maybe_compiled(observe.build, cfg.compile)
         self.tick = 0
         self.stage_times: StageTimes | None = None
         """Set to a `StageTimes` to time the stages of `step` (profiling; None: untimed)."""
@@ -597,9 +598,9 @@ class FleetEnv:
         now = st.t.float() * sc.dt_s
         view = observe.neighbour_view(self.comm_state.held_msg, self.comm_state.held_stamp, now, self.config.belief)
         std = torch.sqrt(torch.diagonal(st.cov, dim1=-2, dim2=-1).clamp(min=0.0))
-        return observe.build(st.mean, std, st.route, st.ranges, st.wall_front, st.range_closing, view, st.nu,
-                             sc.target_speed_mps, sc.vehicle.length_m, self.nominal.ref_offset_m, self.routes,
-                             self.table, self.zone_m, NOISE.range_std_m)
+        return self._build_obs(st.mean, std, st.route, st.ranges, st.wall_front, st.range_closing, view, st.nu,
+                               sc.target_speed_mps, sc.vehicle.length_m, self.nominal.ref_offset_m, self.routes,
+                               self.table, self.zone_m, NOISE.range_std_m)
 
     def global_state(self) -> torch.Tensor:
         """[E, 9 N + 1] truth for the centralized critic: per agent x, y (/ lap or route scale), cos, sin of the

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import tempfile
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -227,7 +228,9 @@ def run(controller: str, policy_path: str | None = None, duration_s: float = 60.
         from marlcc.trainer.evaluate import onnx_policy
 
         policy = onnx_policy(str(policy_path))
-    with tempfile.TemporaryDirectory() if workdir is None else _keep(workdir) as tmp:
+    if workdir is not None:
+        Path(workdir).mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory() if workdir is None else nullcontext(str(workdir)) as tmp:
         tmp = Path(tmp)
         nodes, edges = network_xml(circumference)
         (tmp / "ring.nod.xml").write_text(nodes)
@@ -298,8 +301,8 @@ def _drive(traci, controller, policy, sc, fleet: Fleet, params, ctrl, mounts, du
             for k, i in enumerate(egos):
                 traci.vehicle.setSpeed(ids[i], float(max(v[i] + nu[k, 0] * dt, 0.0)))
         traci.simulationStep()
-        collided.update(c.collider for c in traci.simulation.getCollisions())
-        collided.update(c.victim for c in traci.simulation.getCollisions())
+        for c in traci.simulation.getCollisions():
+            collided.update((c.collider, c.victim))
         if t >= warmup_s:
             speeds.append(v)
             stds.append(float(np.std(v)))
@@ -332,18 +335,6 @@ def _netconvert(home: Path, tmp: Path) -> None:
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     if proc.returncode != 0:
         raise SumoError(f"netconvert failed: {proc.stderr[-400:]}")
-
-
-class _keep:
-    def __init__(self, path) -> None:
-        self.path = Path(path)
-
-    def __enter__(self) -> str:
-        self.path.mkdir(parents=True, exist_ok=True)
-        return str(self.path)
-
-    def __exit__(self, *exc) -> None:
-        return None
 
 
 def judge(controllers_: tuple[str, ...], policy_path: str | None, duration_s: float, seeds: list[int],

@@ -18,7 +18,7 @@ import time
 
 import torch
 
-from marlcc.trainer.algos import ppo
+from marlcc.trainer.algos import make_learner, ppo
 
 BENCHMARL_MAPPO_FPS = 312.0
 
@@ -27,14 +27,14 @@ def measure(algorithm: str, a: argparse.Namespace) -> dict:
     args = ppo.Args(scenario=a.scenario, algorithm=algorithm, num_agents=a.agents, num_envs=a.envs,
                     num_steps=a.steps, total_env_steps=a.envs * a.steps * (a.iterations + 1), seed=0,
                     shapley_samples=a.samples, shapley_method=a.shapley_method, update_epochs=a.epochs,
-                    compile_sim=a.compile_sim)
-    learner = ppo.Learner(args)
+                    compile_sim=a.compile_sim, maddpg_learning_starts=0)  # maddpg: its gradient steps timed too
+    learner = make_learner(args)
     learner.iterate()  # warm-up
     t0 = time.perf_counter()
     credit = rollout = update = 0.0
     for _ in range(a.iterations):
         s = learner.iterate()
-        credit += s["credit_s"]
+        credit += s.get("credit_s", 0.0)
         rollout += s["rollout_s"]
         update += s["update_s"]
     wall = time.perf_counter() - t0

@@ -67,6 +67,15 @@ def spacing_error(gap: np.ndarray, speed: np.ndarray, standstill_m: float, headw
     return np.asarray(gap) - (standstill_m + headway_s * np.asarray(speed))
 
 
+def control_error(gap: np.ndarray, speed: np.ndarray, standstill_m: float, headway_s: float) -> float:
+    """The spacing-error RMS relative to the mean desired gap (the paper's "control error", a fraction), over the
+    finite car-steps; NaN where there are none."""
+    desired = standstill_m + headway_s * np.asarray(speed, dtype=float)
+    err = np.asarray(gap, dtype=float) - desired
+    ok = np.isfinite(err)
+    return float(np.sqrt(np.mean(err[ok] ** 2)) / np.mean(desired[ok])) if ok.any() else float("nan")
+
+
 def following(gap: np.ndarray, speed: np.ndarray, standstill_m: float, headway_s: float,
               factor: float = 3.0) -> np.ndarray:
     """True where a car is following the one ahead: gap below `factor` desired gaps (the reward's follow range)."""

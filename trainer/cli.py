@@ -6,6 +6,7 @@
     marlcc-train evaluate --sumo --onnx models/ring.onnx --episodes 5 --plot sumo_ring.png
     marlcc-train plot runs/*/progress.csv --out curves.png
     marlcc-train export --checkpoint runs/testbed_marlcc_s1/checkpoint.pt --out models/testbed.onnx
+    marlcc-train experiment convergence --budget 300000 --seeds 1 2 3   (--list: all experiments)
     marlcc-train baseline --library benchmarl --algorithm mappo --scenario testbed --budget 200000
 
 A run directory holds `args.json`, `progress.csv` (one row per iteration), TensorBoard events and
@@ -35,6 +36,7 @@ COMMANDS = {
     "plot": "training curves over seeds with confidence bands (PNG)",
     "export": "write the deterministic belief-conditioned actor to ONNX with layout metadata",
     "baseline": "train an outside library's algorithm (BenchMARL) on a scenario and export its policy",
+    "experiment": "run one of the paper's experiments over seeds: CSV, Markdown table with 95 % CIs, PNGs",
     "plot-track": "draw a track (a built-in map or a track file): walls, centre line, crossings, starting grid",
 }
 
@@ -183,6 +185,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     baseline.add_options(sub.add_parser("baseline", help=COMMANDS["baseline"]))
 
+    from marlcc.trainer import experiments
+
+    experiments.add_options(sub.add_parser("experiment", help=COMMANDS["experiment"].replace("%", "%%"),
+                                           description=experiments.__doc__,
+                                           formatter_class=argparse.RawDescriptionHelpFormatter))
     pt = sub.add_parser("plot-track", help=COMMANDS["plot-track"])
     pt.add_argument("track", help="testbed, ring, or a track file (.toml)")
     pt.add_argument("--out", type=pathlib.Path, default=None, help="PNG to write (default <track name>.png)")
@@ -196,6 +203,7 @@ CSV_FIELDS = ("iteration", "global_step", "wall_s", "episode_return", "episodes"
               "explained_variance", "explained_variance_private", "value_clipfrac", "value_clipfrac_first",
               "policy_std", "early_stop", "credit_explained_variance", "credit_weight", "credit_abs_mean", "q_loss",
               "episode_length", "frames_per_s", "rollout_s", "update_s", "credit_s", "learning_rate", "bc_loss",
+              "critic_loss", "actor_loss", "q_mean", "gradient_steps", "replay_frames",  # maddpg
               "eval_return", "eval_collision_free")
 
 
@@ -262,7 +270,9 @@ def cmd_train(ns: argparse.Namespace, out: TextIO = sys.stderr) -> int:
         if diff:
             raise SystemExit(f"marlcc-train: --resume with different settings {diff} (checkpoint, now)")
     run_dir.mkdir(parents=True, exist_ok=True)
-    learner = ppo.Learner(args)
+    from marlcc.trainer.algos import make_learner
+
+    learner = make_learner(args)
     wall_offset = 0.0
     if ckpt is not None:
         learner.load_state_dict(ckpt)
@@ -430,6 +440,12 @@ def cmd_baseline(ns: argparse.Namespace) -> int:
     return baseline.main(ns)
 
 
+def cmd_experiment(ns: argparse.Namespace) -> int:
+    from marlcc.trainer import experiments
+
+    return experiments.main(ns)
+
+
 def cmd_plot_track(ns: argparse.Namespace) -> int:
     from marlcc.shared.track import by_name, start_grid
     from marlcc.trainer import plots
@@ -447,7 +463,7 @@ def cmd_plot_track(ns: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     ns = build_parser().parse_args(argv)
     handlers = {"train": cmd_train, "evaluate": cmd_evaluate, "plot": cmd_plot, "export": cmd_export,
-                "baseline": cmd_baseline, "plot-track": cmd_plot_track}
+                "baseline": cmd_baseline, "plot-track": cmd_plot_track, "experiment": cmd_experiment}
     return handlers[ns.command](ns)
 
 

@@ -71,6 +71,7 @@ def trajectory_metrics(truth: np.ndarray, geo: FleetGeometry) -> dict[str, Any]:
     mean_dev, max_dev = metrics.lane_deviation(d)
     return {
         "spacing_error_rms_m": float(metrics.rms(err)),
+        "control_error": metrics.finite_or_none(metrics.control_error(gap, v, geo.standstill_m, geo.headway_s)),
         "min_gap_m": metrics.finite_or_none(float(np.nanmin(gap))),
         "string_stability_max_gain": float(np.nanmax(gains)) if np.any(np.isfinite(gains)) else None,
         "lane_deviation_mean_m": mean_dev,
@@ -210,8 +211,9 @@ def format_report(report: dict[str, Any]) -> str:
     agg = report["aggregate"]
     lines = [f"{report['policy']} on {report['scenario']}: {agg['episodes']} episodes, "
              f"{agg['collision_free_episodes']} collision-free, {agg['collisions_total']:g} collisions in total"]
-    for key in ("return", "collisions", "steps", "spacing_error_rms_m", "min_gap_m", "lane_deviation_mean_m",
-                "lane_deviation_max_m", "string_stability_max_gain", "crossing_conflicts", "mean_speed_mps"):
+    for key in ("return", "collisions", "steps", "spacing_error_rms_m", "control_error", "min_gap_m",
+                "lane_deviation_mean_m", "lane_deviation_max_m", "string_stability_max_gain", "crossing_conflicts",
+                "mean_speed_mps"):
         s = agg.get(key)
         if s and s["mean"] is not None:
             lines.append(f"  {key:<27} mean {s['mean']:10.4g}  median {s['median']:10.4g}  "

@@ -65,10 +65,11 @@ def mean_band(curves: Sequence[tuple[np.ndarray, np.ndarray]], points: int = 100
 
 def plot_curves(csv_paths: Iterable[pathlib.Path], out: pathlib.Path, metric: str = "episode_return",
                 title: str | None = None, references: Mapping[str, Mapping[str, float]] | None = None,
-                ylim: tuple[float, float] | None = None) -> dict[str, int]:
+                ylim: tuple[float, float] | None = None, labels: Mapping[pathlib.Path, str] | None = None
+                ) -> dict[str, int]:
     """Write a PNG of `metric` against frames, one line + band per label, and a dashed horizontal line per
     reference (scenario -> label -> value, e.g. {"testbed": {"CACC": 161.2}}), within `ylim` if given; returns
-    seeds per label."""
+    seeds per label. `labels` (path -> "scenario method ...") overrides the labels read from the runs."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -76,7 +77,8 @@ def plot_curves(csv_paths: Iterable[pathlib.Path], out: pathlib.Path, metric: st
 
     groups: dict[str, list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)
     for path in csv_paths:
-        groups[run_label(pathlib.Path(path))].append(read_curve(pathlib.Path(path), metric))
+        label = (labels or {}).get(pathlib.Path(path)) or run_label(pathlib.Path(path))
+        groups[label].append(read_curve(pathlib.Path(path), metric))
     if not groups:
         raise ValueError("no progress.csv given")
     references = references or {}

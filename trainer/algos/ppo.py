@@ -63,7 +63,7 @@ from marlcc.trainer.env_api import StepResult, VecEnv, check_rollout_budget
 from marlcc.trainer.sim import controllers
 from marlcc.trainer.sim.controllers import ControllerConfig
 
-ALGORITHMS = ("marlcc", "mappo", "ippo")
+ALGORITHMS = ("marlcc", "mappo", "ippo", "maddpg")
 
 
 @dataclass
@@ -71,7 +71,8 @@ class Args:
     scenario: str = "testbed"
     """simulator scenario to train on (testbed, ring, intersection, merge)"""
     algorithm: str = "marlcc"
-    """marlcc (Shapley credit), mappo (shared team reward) or ippo (local rewards)"""
+    """marlcc (Shapley credit), mappo (shared team reward), ippo (local rewards): this file's PPO; or maddpg
+    (off-policy, a shared centralized Q-critic of each agent's local reward; trainer/algos/maddpg.py)"""
     seed: int = 1
     """seed of torch, the simulator and the Shapley permutations"""
     total_env_steps: int = 1_000_000
@@ -205,6 +206,30 @@ class Args:
     """ablation: the simulator gives raw latest measurements instead of filtered beliefs"""
     no_dgc: bool = False
     """ablation: raw (accel, curvature) actions instead of the feedback-linearized virtual control"""
+    maddpg_replay_size: int = 500_000
+    """maddpg: replay capacity in environment frames, preallocated, observations stored as float16 (`maddpg.Replay`:
+    at 5e5, 0.68 GB on the testbed's 5 cars, 1.35 GB with 10, 2.96 GB on the 22-car ring; float32 would take 1.14,
+    2.27 and 4.99 GB). Not saved in checkpoints: --resume refills it and maddpg_learning_starts applies again"""
+    maddpg_batch_size: int = 256
+    """maddpg: replay frames per gradient step (each learning agent of a frame is one critic and one actor sample)"""
+    maddpg_updates: int = 16
+    """maddpg: gradient steps (critic, actor, targets) per iteration: at 64 x 64 frames one per 256 frames, so each
+    frame is sampled about once (batch x updates / frames = 1); on the testbed (one thread) they take 0.7-0.9 s of
+    a 2.5-3.1 s iteration"""
+    maddpg_learning_starts: int = 10_000
+    """maddpg: frames in the replay (collected with the initial actor and OU noise) before the first gradient step"""
+    maddpg_tau: float = 0.01
+    """maddpg: soft update rate of the target actor and critic (target += tau (online - target), MADDPG's 0.01)"""
+    maddpg_actor_lr: float = 1e-4
+    """maddpg: Adam learning rate of the actor (decayed to zero over the budget with anneal_lr)"""
+    maddpg_critic_lr: float = 1e-3
+    """maddpg: Adam learning rate of the critic (decayed to zero over the budget with anneal_lr)"""
+    maddpg_hidden: tuple[int, ...] = (256, 256, 128)
+    """maddpg: hidden layers of the shared centralized critic Q_i(s, o_i, i, a) (the paper's 256-256-128)"""
+    maddpg_ou_theta: float = 0.15
+    """maddpg: mean reversion per step (dt = 1) of the Ornstein-Uhlenbeck exploration noise, per env, agent, action"""
+    maddpg_ou_sigma: float = 0.2
+    """maddpg: OU noise scale in [-1, 1] action units (stationary std sigma / sqrt(2 theta - theta^2): 0.38)"""
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     """extra keyword arguments of the scenario (e.g. packet_loss)"""
     reward_weights: dict[str, float] = field(default_factory=dict)
@@ -222,6 +247,7 @@ class Args:
     def __post_init__(self) -> None:
         self.log_std_bounds = tuple(float(x) for x in self.log_std_bounds)
         self.q_hidden = tuple(int(x) for x in self.q_hidden)
+        self.maddpg_hidden = tuple(int(x) for x in self.maddpg_hidden)
         if len(self.log_std_bounds) != 2 or self.log_std_bounds[0] >= self.log_std_bounds[1]:
             raise ValueError(f"log_std_bounds must be (low, high) with low < high, got {self.log_std_bounds}")
         if self.q_form not in ActionCritic.FORMS:
@@ -243,6 +269,25 @@ class Args:
             raise ValueError("bc_coef > 0 regularizes towards the pretrain controller: set pretrain_controller")
         check_rollout_budget(self, ("num_envs", "num_steps", "num_minibatches", "update_epochs", "total_env_steps",
                                     "noise_hold_steps"))
+        if self.algorithm == "maddpg":
+            if self.pretrain_controller is not None:
+                raise ValueError("pretrain_controller is PPO's imitation start; maddpg does not take it")
+            if self.continuing:
+                raise ValueError("maddpg is episodic (a collision ends the return, the time limit bootstraps): "
+                                 "--continuing is PPO's")
+            check_rollout_budget(self, ("maddpg_batch_size", "maddpg_updates"))
+            if self.maddpg_replay_size < self.num_envs:
+                raise ValueError(f"maddpg_replay_size={self.maddpg_replay_size} holds less than one vector step "
+                                 f"(num_envs={self.num_envs})")
+            if not 0 <= self.maddpg_learning_starts <= min(self.maddpg_replay_size, self.total_env_steps):
+                raise ValueError(f"maddpg_learning_starts={self.maddpg_learning_starts} must be in [0, min(replay "
+                                 f"size, budget)]: more frames than the replay holds or the run collects, it would "
+                                 "never take a gradient step")
+            if not 0.0 < self.maddpg_tau <= 1.0:
+                raise ValueError(f"maddpg_tau must be in (0, 1], got {self.maddpg_tau}")
+            if not 0.0 < self.maddpg_ou_theta < 2.0 or self.maddpg_ou_sigma < 0.0:
+                raise ValueError(f"OU noise needs 0 < theta < 2 (else it does not settle) and sigma >= 0, got theta "
+                                 f"{self.maddpg_ou_theta}, sigma {self.maddpg_ou_sigma}")
 
     @property
     def frames_per_iteration(self) -> int:
@@ -625,6 +670,9 @@ class Learner:
     """Owns the env, the agent and the optimizer; `iterate()` runs one rollout and one update."""
 
     def __init__(self, args: Args, env: VecEnv | None = None) -> None:
+        if args.algorithm == "maddpg":
+            raise ValueError("algorithm maddpg is trainer/algos/maddpg.py's Learner: build it with "
+                             "trainer.algos.make_learner(args)")
         self.args = args
         if args.torch_threads:
             torch.set_num_threads(args.torch_threads)

@@ -1,0 +1,173 @@
+"""`marlcc-train experiment`: job lists, statistics, tables, the local backends and one real tiny sweep."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import pathlib
+
+import pytest
+
+from marlcc.trainer import cli, experiments
+from marlcc.trainer.experiments import EXPERIMENTS, Job, Settings
+
+SETTINGS = Settings(budget=128, runs_root=pathlib.Path("runs"))
+
+
+def test_every_experiment_lists_jobs_and_learners_have_an_algorithm():
+    from marlcc.trainer.algos import ppo
+
+    for exp in EXPERIMENTS.values():
+        jobs = experiments.jobs_of(exp, SETTINGS, [1, 2])
+        assert jobs, exp.name
+        for j in jobs:
+            assert j.method.trained != (j.method.controller is not None)
+            if j.method.trained:
+                assert j.method.algorithm in ppo.ALGORITHMS or j.method.algorithm == "maddpg"
+
+
+def test_job_selection_caps_and_density():
+    exp = EXPERIMENTS["scalability"]
+    jobs = experiments.jobs_of(exp, SETTINGS, [1], methods=["marlcc"])
+    assert {(j.scenario, j.agents) for j in jobs} == {("ring", 10), ("ring", 20), ("ring", 50), ("ring", 100),
+                                                       ("intersection", 10), ("intersection", 20)}
+    ring100 = next(j for j in jobs if j.scenario == "ring" and j.agents == 100)
+    argv = experiments.train_argv(ring100, pathlib.Path("x"), resume=False)
+    assert argv[argv.index("--num-agents") + 1] == "100"
+    circumference = json.loads(argv[argv.index("--env") + 1].partition("=")[2])
+    assert circumference == pytest.approx(230.0 / 22 * 100)
+    assert "--upstream-credit" in argv and "--resume" not in argv
+    with pytest.raises(ValueError, match="no method 'shapley'"):
+        experiments.jobs_of(exp, SETTINGS, [1], methods=["shapley"])
+
+
+def test_env_option_reaches_training_and_evaluation():
+    settings = Settings(budget=128, runs_root=pathlib.Path("runs"),
+                        env=experiments.parse_env(["testbed:horizon_s=3", "ring:human_fraction=0"]))
+    job = Job("credit", "testbed", experiments.MAPPO, 1, None, (), settings)
+    assert experiments.scenario_env(job) == {"horizon_s": 3}
+    with pytest.raises(SystemExit, match="SCENARIO:KEY=JSON"):
+        experiments.parse_env(["horizon_s=3"])
+
+
+def test_ci95_is_the_student_t_half_width():
+    mean, half, n = experiments.ci95([1.0, 2.0, 3.0, None, float("nan")])
+    assert (mean, n) == (2.0, 3)
+    assert half == pytest.approx(4.30 * 1.0 / math.sqrt(3))
+    assert experiments.ci95([5.0]) == (5.0, None, 1)
+    assert experiments.ci95([]) == (None, None, 0)
+
+
+def test_to_95_finds_the_first_point_past_95_percent(tmp_path):
+    path = tmp_path / "progress.csv"
+    rows = [(1, 100, 2, 0.0), (2, 200, 3, ""), (3, 300, 1, 90.0), (4, 400, 4, 96.0), (5, 500, 2, 100.0)]
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["iteration", "global_step", "episodes", "eval_return"])
+        w.writerows(rows)
+    assert experiments.to_95(path) == {"frames": 400.0, "episodes": 10.0}
+
+
+def test_summary_groups_by_cell_and_the_table_shows_each_metric():
+    rows = [{"scenario": "ring", "method": m, "seed": s, "agents": None, "delay_s": d, "loss": 0.0,
+             "return": r} for m, s, d, r in (("marlcc", 1, 0.05, 10.0), ("marlcc", 2, 0.05, 12.0),
+                                              ("marlcc", 1, 0.1, 8.0), ("cacc", 1, 0.05, 9.0))]
+    summary = experiments.summarize(rows, ["return"])
+    cell = next(r for r in summary if r["method"] == "marlcc" and r["delay_s"] == 0.05)
+    assert cell["return"][0] == 11.0 and cell["return"][2] == 2 and cell["seeds"] == [1, 2]
+    assert len(summary) == 3
+    table = experiments.markdown_table(summary, ["return"])
+    assert "| ring | 0.05 | 0.0 | marlcc | 2 | 11.0 ± 12.7 |" in table
+    assert "| ring | 0.05 | 0.0 | cacc | 1 | 9.0 |" in table
+
+
+def test_hil_command_injects_the_link_faults():
+    cmd = experiments.hil_command(experiments.HilRun(0.08, 0.2, 3), pathlib.Path("out"), hil="marlcc-hil")
+    assert cmd[:2] == ["marlcc-hil", "fleet"]
+    assert "all.link=delayed:0.08" in cmd and "all.link=loss:0.2" in cmd
+    assert cmd[cmd.index("--seed") + 1] == "3"
+
+
+def test_unknown_backend_and_missing_ray_are_clear():
+    with pytest.raises(ValueError, match="choose local or ray"):
+        experiments.run_jobs([], backend="slurm")
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        with pytest.raises(SystemExit, match="pip install"):
+            experiments.run_jobs([], backend="ray")
+
+
+def test_a_tiny_sweep_trains_evaluates_and_writes_its_outputs(tmp_path, capsys):
+    """Two seeds of MAPPO on 3 s testbed episodes, through the command a user types, in two local processes;
+    rerunning (in this process) reuses the finished runs and the cached held-out evaluations."""
+    argv = ["experiment", "credit", "--methods", "team reward", "--budget", "128", "--envs", "4", "--steps", "32",
+            "--eval-every", "1", "--val-episodes", "2", "--eval-episodes", "2", "--seeds", "1", "2",
+            "--env", "testbed:horizon_s=3", "--runs-root", str(tmp_path / "runs"), "--out", str(tmp_path / "out")]
+    assert cli.main([*argv, "--workers", "2"]) == 0
+    out = tmp_path / "out"
+    rows = list(csv.DictReader((out / "runs.csv").open()))
+    assert [(r["method"], r["seed"]) for r in rows] == [("team reward", "1"), ("team reward", "2")]
+    assert all(math.isfinite(float(r["return"])) and r["budget"] == "128" for r in rows)
+    assert (tmp_path / "runs" / "128" / "testbed_team_reward_s1" / "checkpoint.pt").exists()
+    table = (out / "table.md").read_text()
+    assert "| testbed | team reward | 2 |" in table and "Claim: Shapley credit" in table
+    assert (out / "curves.png").stat().st_size > 1000
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["budget_frames"] == 128 and summary["seeds"] == [1, 2]
+    stamp = (tmp_path / "runs" / "128" / "testbed_team_reward_s1" / "checkpoint.pt").stat().st_mtime
+    caches = sorted((tmp_path / "runs" / "128" / "testbed_team_reward_s1").glob("heldout_*.json"))
+    assert len(caches) == 1
+    cached = caches[0].stat().st_mtime
+    assert cli.main(argv) == 0  # reused: neither retrained nor re-evaluated
+    assert (tmp_path / "runs" / "128" / "testbed_team_reward_s1" / "checkpoint.pt").stat().st_mtime == stamp
+    assert caches[0].stat().st_mtime == cached
+    assert list(csv.DictReader((out / "runs.csv").open())) == rows
+
+
+class FakeRay:
+    """The part of Ray's API the backend uses: tasks run at once, `wait` hands them back in reverse order."""
+
+    def __init__(self) -> None:
+        self.init_kwargs: dict = {}
+        self.num_cpus = None
+        self.results: dict[int, object] = {}
+
+    def init(self, **kwargs):
+        self.init_kwargs = kwargs
+
+    def remote(self, num_cpus=None):
+        self.num_cpus = num_cpus
+
+        def wrap(fn):
+            results = self.results
+
+            class Task:
+                @staticmethod
+                def remote(job):
+                    ref = len(results)
+                    results[ref] = fn(job)
+                    return ref
+            return Task
+        return wrap
+
+    def wait(self, refs, num_returns=1):
+        return [refs[-1]], refs[:-1]
+
+    def get(self, ref):
+        return self.results[ref]
+
+
+def test_ray_backend_submits_every_job_and_keeps_the_job_order(monkeypatch):
+    import sys
+
+    fake = FakeRay()
+    monkeypatch.setitem(sys.modules, "ray", fake)
+    monkeypatch.setattr(experiments, "run_job", lambda job: [{"seed": job.seed}])
+    settings = Settings(budget=128, runs_root=pathlib.Path("runs"), threads=2)
+    jobs = [Job("credit", "testbed", experiments.MAPPO, seed, None, (), settings) for seed in (1, 2, 3)]
+    seen = []
+    rows = experiments.run_jobs(jobs, backend="ray", progress=lambda done, total, job, s: seen.append(job.seed))
+    assert rows == [{"seed": 1}, {"seed": 2}, {"seed": 3}]
+    assert seen == [3, 2, 1] and fake.num_cpus == 2 and fake.init_kwargs["ignore_reinit_error"]

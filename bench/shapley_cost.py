@@ -1,11 +1,16 @@
 """Time per step of Shapley credit (coalition values + combination) against N, K and the method.
 
-    .venv/bin/python bench/shapley_cost.py [--envs 64] [--env synthetic|testbed|ring] [--json out.json]
+    .venv/bin/python bench/shapley_cost.py [--envs 64] [--env synthetic|critic|critic-additive|testbed|ring] \
+        [--json out.json]
 
 `synthetic` is a platoon-like counterfactual game in the efficient form the simulator uses: each
 agent's two possible next states (own action, default action) are computed once, and a coalition's
 value is the team reward of the states selected by its membership (reward of car j depends on j and
 the car ahead). `testbed`/`ring` time the real `VecEnv.coalition_values` (where N fits the scenario).
+`critic` times MARL-CC's coalition values as the learner computes them now: batched evaluations of its
+action-value critic (`ppo.coalition_advantages`, `ActionCritic` of the `mlp` form, hidden 256-256, the ring's
+state size 9 N + 1), one sample per env; `critic-additive` the default additive form, where the learner uses
+the closed form instead (each agent's own term: one evaluation per sample, whatever the method).
 Rows over MAX_ELEMENTS (envs x coalitions x agents) are skipped rather than run out of memory.
 """
 
@@ -69,6 +74,22 @@ def real_env_values(scenario: str, envs: int, agents: int):
     return lambda coalitions: env.coalition_values(actions, coalitions)
 
 
+def critic_values(envs: int, agents: int, form: str = "mlp"):
+    """MARL-CC's coalition values v(S) = A(s, a_S, mu_-S) - A(s, mu) from an untrained action-value critic."""
+    from marlcc.trainer.algos import ppo
+
+    g = torch.Generator().manual_seed(0)
+    critic = ppo.ActionCritic(9 * agents + 1, agents, 2, (256, 256), form)
+    state = torch.randn(envs, 9 * agents + 1, generator=g)
+    actions, means = torch.randn(envs, agents, 2, generator=g), torch.randn(envs, agents, 2, generator=g)
+    mask = torch.ones(envs, agents, dtype=torch.bool)
+
+    def values(coalitions: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return ppo.coalition_advantages(critic, state, actions, means, mask, coalitions)
+    return values
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--envs", type=int, default=64)
@@ -88,8 +109,12 @@ def main() -> None:
     for n in a.agents:
         configs = [("exact", 0)] if n <= 10 else []
         configs += [("mc", k) for k in a.samples] + [("factorised", 0)]
-        values_fn = (SyntheticGame(a.envs, n).coalition_values if a.env == "synthetic"
-                     else real_env_values(a.env, a.envs, n))
+        if a.env == "synthetic":
+            values_fn = SyntheticGame(a.envs, n).coalition_values
+        elif a.env.startswith("critic"):
+            values_fn = critic_values(a.envs, n, "additive" if a.env == "critic-additive" else "mlp")
+        else:
+            values_fn = real_env_values(a.env, a.envs, n)
         for method, k in configs:
             c_est = {"exact": 2**n, "mc": k * (n - 1) + 2, "factorised": 2 + n * 2**min(n, 5)}[method]
             row = {"method": method, "agents": n, "samples": k or None, "envs": a.envs, "env": a.env,

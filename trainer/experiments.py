@@ -138,7 +138,8 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
     Experiment(
         "string-stability",
         "the learned platoon damps the leader's dip along the string (spacing-error gain <= 1)",
-        ("ring",), (MARLCC, MAPPO, CACC), 300_000, (*BASE_METRICS, "string_stability_max_gain")),
+        ("ring",), (MARLCC, MAPPO, CACC), 300_000,
+        (*BASE_METRICS, "string_stability_max_gain", "string_stability_median_gain")),
 )}
 
 
@@ -336,7 +337,9 @@ def heldout_figures(agg: dict[str, Any], job: Job) -> dict[str, float | None]:
     return {"return": ret, "collisions_per_episode": mean("collisions"),
             "collision_free": agg["collision_free_episodes"] / max(1, agg["episodes"]),
             "spacing_error_rms_m": mean("spacing_error_rms_m"), "control_error": mean("control_error"),
-            "string_stability_max_gain": mean("string_stability_max_gain"), "min_gap_m": mean("min_gap_m"),
+            "string_stability_max_gain": mean("string_stability_max_gain"),
+            "string_stability_median_gain": (agg.get("string_stability_max_gain") or {}).get("median"),
+            "min_gap_m": mean("min_gap_m"),
             "mean_speed_mps": mean("mean_speed_mps"),
             "return_per_agent": ret / n if ret is not None and n else None, "episodes": agg["episodes"]}
 
@@ -535,16 +538,17 @@ def plot_experiment(exp: Experiment, rows: Sequence[dict[str, Any]], summary: Se
         fig.savefig(path, dpi=120)
         plt.close(fig)
         written.append(path)
-    if "string_stability_max_gain" in exp.metrics:
+    if "string_stability_median_gain" in exp.metrics:
         path = out / "string_stability.png"
-        stats = [(f"{r['scenario']} {r['method']}", *r["string_stability_max_gain"][:2]) for r in summary
-                 if r["string_stability_max_gain"][0] is not None]
+        stats = [(f"{r['scenario']} {r['method']}", *r["string_stability_median_gain"][:2]) for r in summary
+                 if r["string_stability_median_gain"][0] is not None]
         if stats:
             fig, ax = plt.subplots(figsize=(6, 4))
             names, mean, half = zip(*stats, strict=True)
             ax.bar(names, mean, yerr=[h or 0.0 for h in half], capsize=4, color="C0")
             ax.axhline(1.0, color="black", linestyle="--", linewidth=1, label="gain 1 (string stable below)")
-            ax.set_ylabel("largest spacing-error gain along the platoon")
+            ax.set_yscale("log")
+            ax.set_ylabel("largest spacing-error gain along the platoon\n(median over episodes, mean over seeds)")
             ax.legend(fontsize=8)
             fig.tight_layout()
             fig.savefig(path, dpi=120)

@@ -171,3 +171,33 @@ def test_ray_backend_submits_every_job_and_keeps_the_job_order(monkeypatch):
     rows = experiments.run_jobs(jobs, backend="ray", progress=lambda done, total, job, s: seen.append(job.seed))
     assert rows == [{"seed": 1}, {"seed": 2}, {"seed": 3}]
     assert seen == [3, 2, 1] and fake.num_cpus == 2 and fake.init_kwargs["ignore_reinit_error"]
+
+
+def test_flag_value_reads_both_spellings_and_the_last_one():
+    flags = ("--safety-headway-s", "0.4", "--gamma=0.99", "--safety-headway-s=0.5")
+    assert experiments.flag_value(flags, "--safety-headway-s") == "0.5"
+    assert experiments.flag_value(flags, "--gamma") == "0.99"
+    assert experiments.flag_value(flags, "--seed") is None
+
+
+def test_barrier_baseline_pushes_through_the_learners_safety_layer():
+    """The barrier row is full demand capped by the same safety layer the learners train behind: +1 where the
+    layer allows it, less behind a car, never more; lateral 0; on the ring with the shipped 0.4 s headway."""
+    import torch
+
+    from marlcc.trainer.algos import ppo
+
+    job = Job("string-stability", "ring", experiments.BARRIER, 1, None, (), SETTINGS)
+    env = experiments.evaluation_env(job, seed=3, episodes=2)
+    policy = experiments.baseline_policy(job, env)
+    obs = env.reset(seed=3).obs
+    for _ in range(100):  # 5 s: the platoon moves, the last applied action (the layer's low-pass) is no longer 0
+        obs = env.step(policy(obs)).obs
+    act = policy(obs) / env.action_scale
+    layer = ppo.make_safety_layer(ppo.Args(scenario="ring", safety_headway_s=0.4), env)
+    push = torch.zeros_like(act)
+    push[..., 0] = 1.0
+    assert torch.allclose(act, layer(obs, push))
+    assert (act[..., 1] == 0).all() and (act[..., 0] <= 1.0 + 1e-6).all()
+    wider = ppo.make_safety_layer(ppo.Args(scenario="ring", safety_headway_s=2.0), env)(obs, push)
+    assert (wider[..., 0] < act[..., 0] - 1e-3).any()  # the headway read from the ring's flags matters

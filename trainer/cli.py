@@ -142,7 +142,13 @@ def build_parser() -> argparse.ArgumentParser:
     who = ev.add_mutually_exclusive_group(required=True)
     who.add_argument("--checkpoint", type=pathlib.Path, help="a train checkpoint.pt")
     who.add_argument("--onnx", type=pathlib.Path, help="an exported policy (run through onnxruntime)")
-    who.add_argument("--controller", choices=["cacc", "idm"], help="a classical controller of the simulator")
+    who.add_argument("--controller", choices=["cacc", "idm", "barrier"],
+                     help="a classical controller of the simulator, or barrier: full along-track demand through "
+                          "the learners' safety layer (its headway: --safety-headway-s), the baseline a learned "
+                          "policy behind that layer has to beat")
+    ev.add_argument("--safety-headway-s", type=float, default=None,
+                    help="--controller barrier: the safety layer's headway (default: train's 0.6 s; the shipped "
+                         "ring model's is 0.4)")
     ev.add_argument("--scenario", help="default: the checkpoint's or the model's scenario (testbed otherwise)")
     ev.add_argument("--episodes", type=int, default=20)
     ev.add_argument("--num-envs", type=int, default=10, help="episodes run in parallel")

@@ -199,6 +199,10 @@ def evaluate_cli(ns: argparse.Namespace) -> dict[str, Any]:
         policy = actor_policy(ppo.actor_from_checkpoint(ckpt), env.action_scale)
     elif ns.onnx is not None:
         policy = onnx_policy(str(ns.onnx), env.action_scale)
+    elif ns.controller == "barrier":
+        headway = getattr(ns, "safety_headway_s", None)
+        policy = ppo.barrier_policy(args if headway is None else ppo.Args(scenario=scenario, safety_headway_s=headway),
+                                    env)
     else:
         policy = controller_policy(env, ns.controller)
     episodes = run_episodes(env, policy, ns.episodes, ns.seed)

@@ -56,7 +56,7 @@ class Method:
     scenario_flags: tuple[tuple[str, tuple[str, ...]], ...] = ()
     """flags for one scenario only, e.g. (("ring", ("--upstream-credit", "4")),)"""
     controller: str | None = None
-    """cacc or idm: evaluated on the same episodes, not trained"""
+    """cacc, idm or barrier: evaluated on the same episodes, not trained"""
 
     @property
     def trained(self) -> bool:
@@ -89,6 +89,9 @@ MAPPO = Method("mappo", "mappo")
 IPPO = Method("ippo", "ippo")
 MADDPG = Method("maddpg", "maddpg")
 CACC = Method("cacc", controller="cacc")
+BARRIER = Method("barrier", controller="barrier")
+"""full along-track demand through the learners' safety layer (`ppo.barrier_policy`): what a learner that always
+pushed would drive"""
 COMMON_FLAGS = {"ring": ("--safety-headway-s", "0.4")}
 """Settings of every learner on a scenario (the shipped ring policy's); every scenario also trains the
 longitudinal control only (`--no-learn-lateral`, the lane-keeping assist steers), as the shipped models do."""
@@ -102,7 +105,7 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
         "convergence",
         "MARL-CC converges in ~3e4 steps against MADDPG's ~7e4 and reaches 95 % of its final return at 4.8k "
         "episodes against MADDPG's 10.2k; it beats MAPPO and the classical controllers",
-        ("ring", "testbed", "intersection", "merge"), (MARLCC, MAPPO, IPPO, MADDPG, CACC), 300_000,
+        ("ring", "testbed", "intersection", "merge"), (MARLCC, MAPPO, IPPO, MADDPG, CACC, BARRIER), 300_000,
         (*BASE_METRICS, "frames_to_95", "episodes_to_95", "train_wall_s")),
     Experiment(
         "credit",
@@ -114,7 +117,7 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
                 ("--shapley-method", "factorised", "--shapley-neighbourhood", "3", "--q-form", "mlp")),
          Method("shapley additive", "marlcc"),
          Method("shapley upstream k=2", "marlcc", ("--upstream-credit", "2")),
-         Method("team reward", "mappo"), Method("local reward", "ippo")),
+         Method("team reward", "mappo"), Method("local reward", "ippo"), CACC, BARRIER),
         300_000, (*BASE_METRICS, "frames_to_95")),
     Experiment(
         "ablations",
@@ -123,22 +126,22 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
         ("ring",),
         (MARLCC, Method("marlcc --no-belief", "marlcc", ("--no-belief",), MARLCC.scenario_flags),
          Method("marlcc --no-dgc", "marlcc", ("--no-dgc",), MARLCC.scenario_flags),
-         Method("marlcc --no-shapley", "marlcc", ("--no-shapley",)), CACC),
+         Method("marlcc --no-shapley", "marlcc", ("--no-shapley",)), CACC, BARRIER),
         300_000, BASE_METRICS),
     Experiment(
         "robustness",
         "stable to 80 ms delay and 20 % packet loss (trained at 50 ms / 5 %)",
-        ("ring",), (MARLCC, CACC), 300_000, BASE_METRICS,
+        ("ring",), (MARLCC, CACC, BARRIER), 300_000, BASE_METRICS,
         radio=tuple((d, p) for d in GRID_DELAYS for p in GRID_LOSSES)),
     Experiment(
         "scalability",
         "the return per agent drops only 4.8 % from N = 20 to N = 100 (factorised credit)",
-        ("ring", "intersection"), (MARLCC, CACC), 300_000, (*BASE_METRICS, "return_per_agent", "frames_per_s"),
+        ("ring", "intersection"), (MARLCC, CACC, BARRIER), 300_000, (*BASE_METRICS, "return_per_agent", "frames_per_s"),
         agents=(10, 20, 50, 100), max_agents=(("intersection", 20),)),
     Experiment(
         "string-stability",
         "the learned platoon damps the leader's dip along the string (spacing-error gain <= 1)",
-        ("ring",), (MARLCC, MAPPO, CACC), 300_000,
+        ("ring",), (MARLCC, MAPPO, CACC, BARRIER), 300_000,
         (*BASE_METRICS, "string_stability_max_gain", "string_stability_median_gain")),
 )}
 
@@ -290,12 +293,36 @@ def learned_policy(job: Job, run_dir: pathlib.Path | None, env) -> Callable:
     return evaluate.actor_policy(ppo.actor_from_checkpoint(torch.load(path, weights_only=False)), env.action_scale)
 
 
+def flag_value(flags: Sequence[str], name: str) -> str | None:
+    """The value of `--name V` or `--name=V` in a flag list (the last one given), else None."""
+    value = None
+    for i, flag in enumerate(flags):
+        if flag == name and i + 1 < len(flags):
+            value = flags[i + 1]
+        elif flag.startswith(name + "="):
+            value = flag.partition("=")[2]
+    return value
+
+
+def baseline_policy(job: Job, env) -> Callable:
+    """A controller row: CACC or IDM, or the barrier baseline behind the safety layer the job's learners train
+    with (the scenario's flags and `--train-arg`s: `--safety-headway-s` and the margin and speed-cap factors)."""
+    from marlcc.trainer.algos import ppo
+    from marlcc.trainer.sim.controllers import controller_policy
+
+    if job.method.controller != "barrier":
+        return controller_policy(env, str(job.method.controller))
+    flags = (*COMMON_FLAGS.get(job.scenario, ()), *job.settings.train_args)
+    safety = {name: float(v) for name in ("safety_headway_s", "safety_margin_factor", "safety_max_speed_factor")
+              if (v := flag_value(flags, "--" + name.replace("_", "-"))) is not None}
+    return ppo.barrier_policy(ppo.Args(scenario=job.scenario, **safety), env)
+
+
 def run_job(job: Job) -> list[dict[str, Any]]:
     """Train (if the method learns and no --onnx is given), evaluate held out; one row per radio cell."""
     import torch
 
     from marlcc.trainer import evaluate
-    from marlcc.trainer.sim.controllers import controller_policy
 
     s, m = job.settings, job.method
     torch.set_num_threads(s.threads)
@@ -315,7 +342,7 @@ def run_job(job: Job) -> list[dict[str, Any]]:
             agg = json.loads(cache.read_text())
         else:
             env = evaluation_env(job, seed, s.eval_episodes, comm)
-            policy = controller_policy(env, m.controller) if not m.trained else learned_policy(job, run_dir, env)
+            policy = learned_policy(job, run_dir, env) if m.trained else baseline_policy(job, env)
             t0 = time.monotonic()
             agg = evaluate.aggregate(evaluate.run_episodes(env, policy, s.eval_episodes, seed))
             if cache is not None:
@@ -361,7 +388,8 @@ def training_figures(csv_path: pathlib.Path) -> dict[str, float | None]:
     rows = list(csv.DictReader(csv_path.open())) if csv_path.exists() else []
     reached = to_95(csv_path) if rows else {"frames": None, "episodes": None}
     rates = [float(r["frames_per_s"]) for r in rows if r.get("frames_per_s") not in (None, "")]
-    return {"frames_to_95": reached["frames"], "episodes_to_95": reached["episodes"],
+    return {"frames": float(rows[-1]["global_step"]) if rows else None,
+            "frames_to_95": reached["frames"], "episodes_to_95": reached["episodes"],
             "train_wall_s": float(rows[-1]["wall_s"]) if rows and rows[-1].get("wall_s") else None,
             "frames_per_s": statistics.median(rates) if rates else None}
 
@@ -486,9 +514,11 @@ def plot_experiment(exp: Experiment, rows: Sequence[dict[str, Any]], summary: Se
               (f" N={r['agents']}" if r.get("agents") else "") for r in rows if r.get("budget")}
     curves = {p: label for p, label in curves.items() if p.exists()}
     if curves:
-        refs = {r["scenario"]: {"CACC (held out)": r["return"][0]} for r in summary
-                if r["method"] == "cacc" and r["return"][0] is not None and not r.get("agents")
-                and r.get("delay_s") is None}
+        refs: dict[str, dict[str, float]] = defaultdict(dict)
+        for r in summary:
+            if r["method"] in ("cacc", "barrier") and r["return"][0] is not None and not r.get("agents") \
+                    and r.get("delay_s") is None:
+                refs[r["scenario"]][f"{r['method']} (held out)"] = r["return"][0]
         path = out / "curves.png"
         plots.plot_curves(list(curves), path, metric="eval_return", references=refs, labels=curves,
                           title=f"{exp.name}: validation return")

@@ -322,6 +322,25 @@ def make_safety_layer(args: Args, env: VecEnv) -> SafetyLayer | None:
                        max(lane_limit, 0.0), car.ref_offset_m, assist, args.action_smoothing, cap)
 
 
+def barrier_policy(args: Args, env: VecEnv):
+    """The safety layer alone at full along-track demand: `obs -> actions` in physical units that push +1 and
+    let the headway barrier, the speed cap and the crossing clearance of `make_safety_layer(args, env)` decide
+    (the lateral channel 0: the lane-keeping assist steers). A learner behind the same layer that always pushed
+    would drive this, so it is the baseline a learned policy has to beat, beside CACC; MADDPG on the testbed
+    converged to it (results/README.md)."""
+    safety = make_safety_layer(args, env)
+    if safety is None:
+        raise ValueError("the barrier baseline needs the safety layer (shared observation layout, DGC on)")
+    scale = env.action_scale
+
+    def act(obs: torch.Tensor) -> torch.Tensor:
+        push = torch.zeros(*obs.shape[:-1], env.action_dim, dtype=obs.dtype, device=obs.device)
+        push[..., 0] = 1.0
+        with torch.no_grad():
+            return safety(obs, push) * scale.to(obs.device)
+    return act
+
+
 def make_env(args: Args) -> VecEnv:
     """The simulator's batched env for `args` (belief and DGC switched by the ablation flags)."""
     from marlcc.trainer.sim.env import FleetEnv, SimConfig

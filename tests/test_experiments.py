@@ -201,3 +201,12 @@ def test_barrier_baseline_pushes_through_the_learners_safety_layer():
     assert (act[..., 1] == 0).all() and (act[..., 0] <= 1.0 + 1e-6).all()
     wider = ppo.make_safety_layer(ppo.Args(scenario="ring", safety_headway_s=2.0), env)(obs, push)
     assert (wider[..., 0] < act[..., 0] - 1e-3).any()  # the headway read from the ring's flags matters
+
+
+def test_evaluate_runs_the_barrier_baseline_from_the_command_line(tmp_path):
+    out = tmp_path / "barrier.json"
+    assert cli.main(["evaluate", "--controller", "barrier", "--scenario", "testbed", "--episodes", "2",
+                     "--num-envs", "2", "--env", "horizon_s=3", "--safety-headway-s", "0.4", "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["policy"] == "barrier" and report["aggregate"]["episodes"] == 2
+    assert math.isfinite(report["aggregate"]["return"]["mean"])

@@ -330,22 +330,8 @@ class Learner:
         self.iteration += 1
         stats = {k: sum(s[k] for s in steps) / len(steps) if steps else float("nan")
                  for k in ("critic_loss", "actor_loss", "q_mean")}
-        stats.update(
-            iteration=self.iteration,
-            global_step=self.global_step,
-            frames_per_s=a.frames_per_iteration / (t2 - t0),
-            rollout_s=t1 - t0,
-            update_s=t2 - t1,
-            gradient_steps=len(steps),
-            replay_frames=self.replay.size,
-            mean_step_reward=mean_reward,
-            episodes=len(self.episode_returns),
-            episode_return=(sum(self.episode_returns) / len(self.episode_returns)) if self.episode_returns
-            else float("nan"),
-            learning_rate=self.optimizer.param_groups[0]["lr"],
-        )
-        for key, vals in self.episode_infos.items():
-            stats[f"episode_{key}"] = sum(vals) / len(vals)
+        stats.update(ppo.iteration_stats(self, t1 - t0, t2 - t1), gradient_steps=len(steps),
+                     replay_frames=self.replay.size, mean_step_reward=mean_reward)
         return stats
 
     @property

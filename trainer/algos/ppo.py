@@ -1026,22 +1026,8 @@ class Learner:
         stats = self.update(rollout, next_value)
         t2 = time.perf_counter()
         self.iteration += 1
-        stats.update(
-            iteration=self.iteration,
-            global_step=self.global_step,
-            frames_per_s=a.frames_per_iteration / (t2 - t0),
-            rollout_s=t1 - t0,
-            update_s=t2 - t1,
-            credit_s=self._credit_seconds,
-            mean_step_reward=rollout.rewards[..., 0][rollout.mask].mean().item(),
-            episodes=len(self.episode_returns),
-            episode_return=(sum(self.episode_returns) / len(self.episode_returns)) if self.episode_returns
-            else float("nan"),
-            learning_rate=self.optimizer.param_groups[0]["lr"],
-            **imitated,
-        )
-        for key, vals in self.episode_infos.items():
-            stats[f"episode_{key}"] = sum(vals) / len(vals)
+        stats.update(iteration_stats(self, t1 - t0, t2 - t1), credit_s=self._credit_seconds,
+                     mean_step_reward=rollout.rewards[..., 0][rollout.mask].mean().item(), **imitated)
         return stats
 
     @property
@@ -1110,6 +1096,19 @@ class Learner:
         self.init_source = ckpt.get("provenance", {}).get("init_from", "none")
         torch.set_rng_state(ckpt["torch_rng"])
         self.generator.set_state(ckpt["generator"])
+
+
+def iteration_stats(learner: Any, rollout_s: float, update_s: float) -> dict[str, float]:
+    """What every learner reports after an iteration (PPO's and MADDPG's): counters, speed, the episodes that
+    ended in it (their mean team return and `final_*` summaries) and the actor's learning rate."""
+    returns = learner.episode_returns
+    stats = {"iteration": learner.iteration, "global_step": learner.global_step,
+             "frames_per_s": learner.args.frames_per_iteration / (rollout_s + update_s), "rollout_s": rollout_s,
+             "update_s": update_s, "episodes": len(returns),
+             "episode_return": sum(returns) / len(returns) if returns else float("nan"),
+             "learning_rate": learner.optimizer.param_groups[0]["lr"]}
+    stats.update({f"episode_{key}": sum(vals) / len(vals) for key, vals in learner.episode_infos.items()})
+    return stats
 
 
 def actor_from_checkpoint(ckpt: dict[str, Any]) -> Actor:

@@ -210,3 +210,18 @@ def test_evaluate_runs_the_barrier_baseline_from_the_command_line(tmp_path):
     report = json.loads(out.read_text())
     assert report["policy"] == "barrier" and report["aggregate"]["episodes"] == 2
     assert math.isfinite(report["aggregate"]["return"]["mean"])
+
+
+def test_an_exported_model_is_the_learner_row_only_where_it_can_be(tmp_path, capfd):
+    """--onnx: the shipped ring model runs at every fleet size of scalability (evaluated, not trained), beside the
+    controllers; an experiment that compares training (credit) refuses it, naming the ones that take it."""
+    model = str(pathlib.Path(__file__).resolve().parents[1] / "models" / "ring.onnx")
+    argv = ["experiment", "scalability", "--onnx", model, "--seeds", "1", "--dry-run", "--out", str(tmp_path)]
+    assert cli.main(argv) == 0
+    lines = [ln for ln in capfd.readouterr().err.splitlines() if ln.startswith(("ring ", "intersection "))]
+    learned = [ln for ln in lines if "marlcc" in ln.split(":")[0]]
+    assert [ln.split()[2] for ln in learned] == ["N=10", "N=20", "N=50", "N=100"]
+    assert all(ln.endswith(f"evaluate {model}") for ln in learned)
+    assert not any(ln.startswith("intersection") for ln in lines)  # the model is the ring's
+    with pytest.raises(SystemExit, match="robustness, string-stability, scalability"):
+        cli.main(["experiment", "credit", "--onnx", model, "--dry-run"])

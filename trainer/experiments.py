@@ -667,7 +667,8 @@ def add_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--train-arg", action="append", default=[], metavar="FLAG",
                    help="one more `marlcc-train train` flag for every run (repeatable), e.g. --train-arg=--gamma=0.998")
     p.add_argument("--onnx", help="evaluate this exported policy as the learner instead of training one "
-                   "(robustness, string stability; the model's scenario must be the experiment's)")
+                   "(robustness, string stability, scalability: the model trained at one N, run at every N; the "
+                   "model's scenario must be the experiment's)")
     p.add_argument("--backend", choices=("local", "ray"), default="local",
                    help="local: in this process (--workers 1) or in local processes; ray: Ray tasks")
     p.add_argument("--workers", type=int, default=1, help="local processes running jobs at once")
@@ -693,14 +694,15 @@ def describe() -> str:
     return "\n".join(lines)
 
 
-def main(ns: argparse.Namespace, out_stream=sys.stderr) -> int:
+def main(ns: argparse.Namespace, out_stream=None) -> int:
+    out_stream = out_stream or sys.stderr  # the stream of the call (a redirected or captured one), not of the import
     if ns.list or ns.name is None:
         print(describe())
         return 0 if ns.list else 2
     exp = EXPERIMENTS[ns.name]
-    if ns.onnx and exp.name not in ("robustness", "string-stability"):
-        raise SystemExit(f"marlcc-train experiment {exp.name}: --onnx replaces training only in robustness and "
-                         "string-stability")
+    if ns.onnx and exp.name not in ONNX_EXPERIMENTS:
+        raise SystemExit(f"marlcc-train experiment {exp.name}: --onnx replaces training only in "
+                         f"{', '.join(ONNX_EXPERIMENTS)}")
     settings = Settings(budget=ns.budget or exp.budget, runs_root=ns.runs_root, envs=ns.envs, steps=ns.steps,
                         eval_every=ns.eval_every, val_episodes=ns.val_episodes, eval_episodes=ns.eval_episodes,
                         policy=ns.policy, threads=ns.threads, compile_sim=ns.compile_sim,
@@ -747,6 +749,11 @@ def main(ns: argparse.Namespace, out_stream=sys.stderr) -> int:
     print((out / "table.md").read_text(), file=out_stream)
     print("wrote " + ", ".join(str(p) for p in written), file=out_stream)
     return 0
+
+
+ONNX_EXPERIMENTS = ("robustness", "string-stability", "scalability")
+"""The experiments whose learner row an exported model can be (`--onnx`): they evaluate under other conditions (a
+radio, a platoon's dip, another fleet size) what trained under one."""
 
 
 def model_scenario(onnx: str) -> str:

@@ -655,3 +655,69 @@ def test_a_stuck_beam_is_dropped_early_where_the_map_says_its_range_should_have_
     _, _, first, now = b.monitor.repeats["right"]
     assert abs(now - first) < LIM.beam_stuck_change_m  # the prediction for the right beam barely moved
     assert flagged == {"front_left": LIM.beam_stuck_fast_samples}, flagged
+
+
+def test_the_lag_fit_recovers_a_beams_delay_and_waits_for_excitation():
+    """beam_lag_s: a reading tau late has innovation -tau x the predicted range rate; the least-squares fit gives
+    tau back through range noise, and no answer while the predicted ranges hardly moved (a straight)."""
+    from marlcc.vehicle.brain import beam_lag_s
+
+    rng = np.random.default_rng(1)
+    rates = rng.uniform(-1.0, 1.0, 40)
+    for tau in (0.0, 0.2):
+        pairs = [(-tau * r + rng.normal(0.0, 0.01), r) for r in rates]
+        assert beam_lag_s(pairs) == pytest.approx(tau, abs=0.02)
+    still = [(rng.normal(0.0, 0.01), 0.01) for _ in range(40)]
+    assert beam_lag_s(still, min_excitation_m2ps2=1.0) is None
+    assert beam_lag_s([]) is None
+
+
+def _drive_with_beams(delays_s: dict[str, float], seconds: float = 12.0, s0: float = 0.2):
+    """A brain whose belief sits on the true path of a car driving the testbed lane at 0.8 m/s (reset every tick
+    one tick back, so that its prediction brings it to the truth: this exercises the beam checks alone), fed each
+    beam's true range `delays_s[mount]` seconds late (10 Hz per beam) with 1 cm of noise. Returns the brain and
+    the tick at which each beam was first judged delayed."""
+    b = brain()
+    est = b.estimator
+    mounts = ("front_left", "front_right", "left", "right")
+    tick, v, flagged = 0.05, 0.8, {}
+    rng = np.random.default_rng(2)
+    for k in range(int(seconds / tick)):
+        t = k * tick
+        z = np.array([wrap_s(est.arrays, s0 + v * t), 0.0, 0.0, v, 0.0])
+        est.reset(np.array([wrap_s(est.arrays, z[0] - v * tick), 0.0, 0.0, v, 0.0]),
+                  np.diag([1e-4, 1e-4, 1e-4, 1e-4, 1e-4]))
+        ranges = {}
+        for m in mounts if k % 2 == 0 else ():
+            z_then = z.copy()
+            z_then[0] = wrap_s(est.arrays, s0 + v * max(t - delays_s.get(m, 0.0), 0.0))
+            ranges[m] = float(estimation.hx_ranges(z_then[None, :], est.arrays, est.walls, (est.mounts[m],),
+                                                   est.rays_per_beam)[0, 0]) + rng.normal(0.0, 0.01)
+        b.applied = np.array([v, 0.0])
+        b.estimate(tick, Sample(ranges_new=ranges, ranges_fresh=ranges, imu_age_s=0.01, ranges_age_s=0.05,
+                                device_health=dict(ALL_OK)))
+        for m in b.monitor.delayed:
+            flagged.setdefault(m, k)
+    return b, flagged
+
+
+def test_a_side_front_beam_that_reports_late_is_judged_delayed_and_not_used():
+    """A front_right beam reporting the world 0.2 s late (the fault matrix's ultrasonic.front_right:delayed) passed
+    the per-beam gate through the curves, pulled the belief 1 m along the track and car 2 into the wall. Its lag
+    behind the map's prediction is fitted and the beam dropped; the on-time beams of the same car stay in use."""
+    b, flagged = _drive_with_beams({"front_right": 0.2})
+    assert set(flagged) == {"front_right"}, flagged
+    sample = Sample(device_health=dict(ALL_OK))
+    assert not b.usable(sample, "front_right") and b.genuine(sample, "front_right")  # the range brake still sees it
+    assert all(b.usable(sample, m) for m in ("front_left", "left", "right"))
+    assert b.guard_inputs(sample).lateral_ok
+
+
+def test_beams_on_time_are_never_judged_delayed():
+    """The check's false alarms: 20 s of the testbed (its curves and the crossing) with every beam on time flags
+    none, and every beam's relative delay stays below the threshold."""
+    b, flagged = _drive_with_beams({}, seconds=20.0)
+    assert flagged == {}
+    peaks = b.monitor.view()["beam_lag_peak_s"]
+    assert set(peaks) == {"front_left", "front_right", "left", "right"}, peaks
+    assert max(peaks.values()) < LIM.beam_lag_max_s, peaks

@@ -12,7 +12,8 @@ What the brain adds for safety (`SafetyMonitor`), from the car's own sensors and
   beam that repeats its reading safety.front_stuck_samples times in a row while the car is told to move is
   stuck too (the runtime checks the front one), and so is one that repeats it beam_stuck_fast_samples times
   while the wall range the map predicts for it moved by beam_stuck_change_m: the estimator stops taking it
-  and it keeps no lane;
+  and it keeps no lane; so is one whose readings lag the map's prediction at the belief by more than
+  safety.beam_lag_max_s relative to the car's other beams (a late beam: `relative_lag`);
 - estimator consistency: IMU updates rejected tick after tick (a stuck or wrong IMU, or a car that does not
   move as commanded: a dead motor) -> `estimator_inconsistent`, held for `inconsistent_hold_s`;
 - actuator faults: while motor writes fail the prediction stops trusting the command (the Maestro holds
@@ -111,9 +112,31 @@ RELOCALISE_STEP_M = 0.04
 """Spacing of the along-track offsets `_relocalise` tries (a fit spans about 0.35 m: 3 sigma either side)."""
 RELOCALISE_PERIOD_S = 0.5
 """At most one re-localisation attempt per this (100 poses, 3 rays a beam: about 15 ms here)."""
+LAG_MAX_RATE_MPS = 2.0
+"""A predicted range rate above this is a ray that switched walls (an edge), not motion: not fitted."""
+LAG_MAX_INNOVATION_M = 0.3
+"""A reading this far from the walls' range at the belief sees something else (a car, an opening): not fitted."""
+LAG_MAX_INTERVAL_S = 0.3
+"""Two readings of a beam further apart than this give no predicted range rate."""
 THROUGH_WALL_WINDOW = 30
 """Front readings over which seeing through walls is judged (3 s at 10 Hz; a belief that is briefly off makes a
 good beam look through a wall for a second or so); more than two thirds of them: implausible."""
+
+
+def beam_lag_s(pairs, min_excitation_m2ps2: float = 0.0) -> float | None:
+    """The delay (s) of a beam's readings behind the ranges the map predicts at the belief, from (innovation,
+    predicted range rate) pairs: a reading tau late is the range of tau ago, r - tau * r', so the innovation is
+    -tau * r' and tau = -sum(innovation * r') / sum(r'^2) (least squares). None while sum(r'^2) is at most
+    min_excitation_m2ps2 (or 0): where the beam's wall does not move (a straight) a delay is unobservable, and
+    harmless. An along-track error of the belief looks like a delay too (a belief ahead of the car: the readings
+    are the ranges of behind it), but on every beam alike (`CarBrain.relative_lag`)."""
+    num = den = 0.0
+    for innovation, rate in pairs:
+        num -= innovation * rate
+        den += rate * rate
+    if den <= max(min_excitation_m2ps2, 0.0) or den == 0.0:
+        return None
+    return num / den
 
 
 @dataclass
@@ -152,6 +175,16 @@ class SafetyMonitor:
     relocalise_tried_s: float = -math.inf
     repeats: dict = field(default_factory=dict)
     """Mount -> (its last reading, how many readings in a row repeated it while the car was told to move)."""
+    lag_pairs: dict = field(default_factory=dict)
+    """Mount -> deque of (innovation, predicted range rate) of its latest readings (`beam_lag_s`)."""
+    lag_last: dict = field(default_factory=dict)
+    """Mount -> (time, wall range the map predicted at the belief) of its previous reading."""
+    lag_peak: dict = field(default_factory=dict)
+    """Mount -> the largest relative delay fitted so far (`CarBrain.relative_lag`; diagnostics)."""
+    delayed_ticks: dict = field(default_factory=dict)
+    """Mount -> readings at which it was judged delayed (false alarms show here)."""
+    delayed: set = field(default_factory=set)
+    """Beams whose readings lag the map's prediction by more than safety.beam_lag_max_s (`CarBrain.relative_lag`)."""
     relocalise_attempts: int = 0
     relocalisations: int = 0
     verified_in_place: int = 0
@@ -174,7 +207,9 @@ class SafetyMonitor:
                 "estimator_consistent": self.time_s >= self.inconsistent_until_s,
                 "inconsistent_events": self.inconsistent_events,
                 "inconsistent_reasons": dict(self.inconsistent_reasons),
-                "pose_suspect": self.suspect_from_m is not None,
+                "pose_suspect": self.suspect_from_m is not None, "beams_delayed": sorted(self.delayed),
+                "beam_lag_peak_s": {m: round(v, 3) for m, v in sorted(self.lag_peak.items())},
+                "beam_delayed_readings": dict(sorted(self.delayed_ticks.items())),
                 "relocalisations": self.relocalisations, "verified_in_place": self.verified_in_place}
 
 
@@ -261,7 +296,8 @@ class CarBrain:
     def _observe_repeats(self, sample: Sample) -> None:
         """Count each beam's bit-identical readings in a row while the car is told to move (the front beam's
         stuck check is the runtime's; a beam at its maximum repeats whenever nothing is in range), with the range
-        the map predicts at the belief for the first of them and for the latest."""
+        the map predicts at the belief for the first of them and for the latest; and feed the lag check
+        (`_observe_lag`) with the same predictions."""
         moving = self.applied[0] > 0.0
         names = [m for m, r in sample.ranges_new.items() if m != "front" and r < sensors.ULTRASONIC_MAX_M]
         expected = dict(zip(names, self.estimator.ranges_along(np.zeros(1), names)[0], strict=True)) if names else {}
@@ -272,9 +308,57 @@ class CarBrain:
                 self.monitor.repeats[m] = (r, 0, now, now)
             elif moving:
                 self.monitor.repeats[m] = (r, n + 1, first, now)
+            self._observe_lag(m, r, now)
+
+    def _observe_lag(self, mount: str, reading_m: float, expected_m: float) -> None:
+        """One reading of a side or angled beam against the wall range the map predicts at the belief (before this
+        tick's range update): its innovation and the predicted range rate since the beam's previous reading join
+        the beam's lag window. A beam whose delay relative to the car's other beams (`relative_lag`) exceeds
+        safety.beam_lag_max_s is delayed, and not used by the estimator, until it is below half of that. A
+        side-front reading 0.2 s late passed the per-beam gate through the curves, pulled a car's belief 1 m
+        along the track and the car into the wall (the fault matrix, until this check)."""
+        mon, lim = self.monitor, self.cfg.safety
+        if lim.beam_lag_max_s <= 0.0:
+            return
+        previous = mon.lag_last.get(mount)
+        mon.lag_last[mount] = (mon.time_s, expected_m)
+        if previous is None or not 0.0 < mon.time_s - previous[0] <= LAG_MAX_INTERVAL_S:
+            return
+        rate = (expected_m - previous[1]) / (mon.time_s - previous[0])
+        innovation = reading_m - expected_m
+        if abs(rate) > LAG_MAX_RATE_MPS or abs(innovation) > LAG_MAX_INNOVATION_M:
+            return
+        mon.lag_pairs.setdefault(mount, deque(maxlen=lim.beam_lag_window)).append((innovation, rate))
+        lag = self.relative_lag(mount)
+        if lag is None:
+            return
+        mon.lag_peak[mount] = max(lag, mon.lag_peak.get(mount, -math.inf))
+        if lag > lim.beam_lag_max_s:
+            mon.delayed_ticks[mount] = mon.delayed_ticks.get(mount, 0) + 1
+            mon.delayed.add(mount)
+        elif lag < 0.5 * lim.beam_lag_max_s:
+            mon.delayed.discard(mount)
+
+    def relative_lag(self, mount: str) -> float | None:
+        """The beam's fitted delay (`beam_lag_s`) less the median of the car's other beams' (0 if none has a fit):
+        an along-track error of the belief looks like the same delay on every beam (a late beam that pulled the
+        belief makes its on-time neighbours look late or early too), a late beam like its own. None without a
+        fit of its own."""
+        exc = self.cfg.safety.beam_lag_min_excitation_m2ps2
+        lags = {m: beam_lag_s(p, exc) for m, p in self.monitor.lag_pairs.items()}
+        own = lags.get(mount)
+        if own is None:
+            return None
+        others = [lag for m, lag in lags.items() if m != mount and lag is not None]
+        return own - (float(np.median(others)) if others else 0.0)
 
     def usable(self, sample: Sample, mount: str) -> bool:
-        """The beam's readings are taken: its device health is not UNUSABLE and it is not stuck."""
+        """The estimator takes the beam's readings: they are `genuine` and not delayed."""
+        return self.genuine(sample, mount) and mount not in self.monitor.delayed
+
+    def genuine(self, sample: Sample, mount: str) -> bool:
+        """The beam's readings are ranges (late ones too): its device health is not UNUSABLE and it is not stuck.
+        The range brake takes them: a late range still adds caution."""
         return sample.device_health.get(f"ultrasonic.{mount}", "ok") not in UNUSABLE and not self.stuck(mount)
 
     def stuck(self, mount: str) -> bool:
@@ -570,12 +654,12 @@ class CarBrain:
             range_obstacle_m=mon.range_obstacle_m, range_closing_mps=mon.range_closing_mps,
             front_range_m=sample.ranges_fresh.get("front"),
             corner_range_m=min((r for m, r in sample.ranges_fresh.items()
-                                if m in FORWARD_MOUNTS and m != "front" and self.usable(sample, m)), default=None),
+                                if m in FORWARD_MOUNTS and m != "front" and self.genuine(sample, m)), default=None),
             front_ok=mon.front_bad_since_s is None,
             front_bad_s=0.0 if mon.front_bad_since_s is None else mon.time_s - mon.front_bad_since_s,
             imu_ok=sample.healthy("imu"),
-            lateral_ok=not lateral or any(sample.healthy(d) and not self.stuck(d.removeprefix("ultrasonic."))
-                                          for d in lateral),
+            lateral_ok=not lateral or any(sample.healthy(d) and not self.stuck(m := d.removeprefix("ultrasonic."))
+                                          and m not in mon.delayed for d in lateral),
             actuator_ok=sample.actuator_ok,
             estimator_consistent=mon.time_s >= mon.inconsistent_until_s,
             pose_verified=mon.suspect_from_m is None,

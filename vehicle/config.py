@@ -225,6 +225,16 @@ class SafetySection:
     millimetre readings in a row are rare, and equal ones where the wall moved do not happen)."""
     beam_stuck_change_m: float = 0.05
     """See beam_stuck_fast_samples."""
+    beam_lag_max_s: float = 0.1
+    """A side or angled beam whose readings lag the wall ranges the map predicts at the belief by more than this,
+    relative to the car's other beams (a least-squares fit of the innovation on the predicted range rate over its
+    last beam_lag_window readings, `vehicle.brain.beam_lag_s`), is delayed: the estimator stops taking it until the
+    fit is below half of this (0: no check)."""
+    beam_lag_window: int = 40
+    """Readings of one beam in the lag fit (4 s at 10 Hz)."""
+    beam_lag_min_excitation_m2ps2: float = 2.0
+    """The lag fit counts once the squared predicted range rates of its window sum to this (on a straight a side
+    beam's wall does not move: a lag is unobservable there, and harmless)."""
     front_degraded_speed_mps: float = 0.2
     """Front beam unhealthy: crawl at most this fast for front_degraded_s, then stop under control."""
     front_degraded_s: float = 2.0
@@ -452,8 +462,8 @@ def validate(cfg: CarConfig) -> CarConfig:
     _require(cfg.policy.controller != "policy" or bool(cfg.policy.path), "policy.path",
              "required when policy.controller = 'policy'")
     for f in fields(SafetySection):
-        if f.name == "imu_frozen_samples":
-            _require(cfg.safety.imu_frozen_samples >= 0, "safety.imu_frozen_samples", "must be >= 0 (0: off)")
+        if f.name in ("imu_frozen_samples", "beam_lag_max_s"):
+            _require(getattr(cfg.safety, f.name) >= 0, f"safety.{f.name}", "must be >= 0 (0: off)")
         else:
             _require(getattr(cfg.safety, f.name) > 0, f"safety.{f.name}", "must be > 0")
     _require(cfg.cacc.max_accel_mps2 <= cfg.vehicle.max_accel_mps2, "cacc.max_accel_mps2",

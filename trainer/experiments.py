@@ -356,11 +356,13 @@ def run_job(job: Job) -> list[dict[str, Any]]:
 
 
 def heldout_figures(agg: dict[str, Any], job: Job) -> dict[str, float | None]:
+    """A job's row from its held-out aggregate. The return is the team's, and the team reward is already the mean
+    of the cars' rewards (`trainer.sim.rewards`), so it is the return per agent too: the one figure that compares
+    fleets of different N (until 2026-12-22 `return_per_agent` divided it by N once more)."""
     def mean(key: str) -> float | None:
         return (agg.get(key) or {}).get("mean")
 
     ret = mean("return")
-    n = job.agents or None
     return {"return": ret, "collisions_per_episode": mean("collisions"),
             "collision_free": agg["collision_free_episodes"] / max(1, agg["episodes"]),
             "spacing_error_rms_m": mean("spacing_error_rms_m"), "control_error": mean("control_error"),
@@ -368,7 +370,7 @@ def heldout_figures(agg: dict[str, Any], job: Job) -> dict[str, float | None]:
             "string_stability_median_gain": (agg.get("string_stability_max_gain") or {}).get("median"),
             "min_gap_m": mean("min_gap_m"),
             "mean_speed_mps": mean("mean_speed_mps"),
-            "return_per_agent": ret / n if ret is not None and n else None, "episodes": agg["episodes"]}
+            "return_per_agent": ret, "episodes": agg["episodes"]}
 
 
 def to_95(csv_path: pathlib.Path, metric: str = "eval_return") -> dict[str, float | None]:

@@ -234,3 +234,30 @@ def test_the_return_per_agent_is_the_team_return_at_every_fleet_size():
     job = next(j for j in experiments.jobs_of(exp, SETTINGS, [1]) if j.agents == 100)
     agg = {"return": {"mean": 344.6}, "episodes": 8, "collision_free_episodes": 8}
     assert experiments.heldout_figures(agg, job)["return_per_agent"] == 344.6
+
+
+def test_an_interrupted_training_run_stops_the_sweep_and_resumes_after(tmp_path, monkeypatch):
+    """Ctrl-C (or SIGTERM) in a sweep's training run writes its checkpoint and exits 130; the sweep stops there
+    instead of evaluating the half-trained run as if it were done (it did, 2026-12-22) and the same job resumes."""
+    from marlcc.trainer.algos import ppo
+
+    job = next(j for j in experiments.jobs_of(EXPERIMENTS["credit"], Settings(
+        budget=128, runs_root=tmp_path, envs=4, steps=16, eval_every=1, val_episodes=2, eval_episodes=2,
+        env=(("testbed", "horizon_s", 1.0),)), [1], methods=["team reward"]))
+    real, calls = ppo.Learner.iterate, []
+
+    def stop_at_the_second(self):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(self)
+
+    monkeypatch.setattr(ppo.Learner, "iterate", stop_at_the_second)
+    with pytest.raises(KeyboardInterrupt, match="resumes"):
+        experiments.train(job)
+    ckpt = experiments.run_dir_of(job) / "checkpoint.pt"
+    assert ckpt.exists()
+    monkeypatch.setattr(ppo.Learner, "iterate", real)
+    assert experiments.train(job) == experiments.run_dir_of(job)  # resumed to the end of its budget
+    import torch
+    assert torch.load(ckpt, weights_only=False)["iteration"] == 2

@@ -213,6 +213,9 @@ CSV_FIELDS = ("iteration", "global_step", "wall_s", "episode_return", "episodes"
               "eval_return", "eval_collision_free")
 
 
+INTERRUPTED_EXIT = 130
+"""`train`'s exit status when Ctrl-C or SIGTERM stopped it (the checkpoint is written): not a finished run, so a
+sweep that called it stops too instead of evaluating the half-trained run and going on."""
 RESUMABLE_CHANGES = ("total_env_steps", "torch_threads", "compile_sim")
 """Settings a resumed run may change (a larger budget continues training)."""
 
@@ -332,12 +335,14 @@ def cmd_train(ns: argparse.Namespace, out: TextIO = sys.stderr) -> int:
         if new_csv:
             log.writeheader()
         signal.signal(signal.SIGTERM, _raise_interrupt)
+        interrupted = False
         while not learner.done:
             try:
                 stats = learner.iterate()
             except KeyboardInterrupt:
                 print(f"\ninterrupted at iteration {learner.iteration}; checkpoint written, --resume continues",
                       file=out)
+                interrupted = True
                 break
             if eval_env is not None and learner.iteration % ns.eval_every == 0:
                 stats.update(periodic_evaluation())
@@ -364,7 +369,7 @@ def cmd_train(ns: argparse.Namespace, out: TextIO = sys.stderr) -> int:
     if writer is not None:
         writer.close()
     print(f"\n{run_dir}: {learner.iteration} iterations, {learner.global_step:,} frames", file=out)
-    return 0
+    return INTERRUPTED_EXIT if interrupted else 0
 
 
 # -- evaluate / plot / export -------------------------------------------------------------------------

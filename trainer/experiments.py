@@ -259,6 +259,8 @@ def train(job: Job) -> pathlib.Path:
         if state["iteration"] >= ppo.Args(**state["args"]).num_iterations:
             return run_dir
     code = cli.main(train_argv(job, run_dir, resume=ckpt.exists()))
+    if code == cli.INTERRUPTED_EXIT:
+        raise KeyboardInterrupt(f"{run_dir} interrupted; the same command resumes it")
     if code:
         raise RuntimeError(f"marlcc-train {' '.join(train_argv(job, run_dir, ckpt.exists()))} exited {code}")
     return run_dir

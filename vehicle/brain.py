@@ -177,6 +177,8 @@ class SafetyMonitor:
     """Mount -> (its last reading, how many readings in a row repeated it while the car was told to move)."""
     lag_pairs: dict = field(default_factory=dict)
     """Mount -> deque of (innovation, predicted range rate) of its latest readings (`beam_lag_s`)."""
+    lag_fits: dict = field(default_factory=dict)
+    """Mount -> its fitted delay at its latest reading (`beam_lag_s`; None: not enough excitation)."""
     lag_last: dict = field(default_factory=dict)
     """Mount -> (time, wall range the map predicted at the belief) of its previous reading."""
     lag_peak: dict = field(default_factory=dict)
@@ -328,7 +330,9 @@ class CarBrain:
         innovation = reading_m - expected_m
         if abs(rate) > LAG_MAX_RATE_MPS or abs(innovation) > LAG_MAX_INNOVATION_M:
             return
-        mon.lag_pairs.setdefault(mount, deque(maxlen=lim.beam_lag_window)).append((innovation, rate))
+        pairs = mon.lag_pairs.setdefault(mount, deque(maxlen=lim.beam_lag_window))
+        pairs.append((innovation, rate))
+        mon.lag_fits[mount] = beam_lag_s(pairs, lim.beam_lag_min_excitation_m2ps2)
         lag = self.relative_lag(mount)
         if lag is None:
             return
@@ -344,8 +348,7 @@ class CarBrain:
         an along-track error of the belief looks like the same delay on every beam (a late beam that pulled the
         belief makes its on-time neighbours look late or early too), a late beam like its own. None without a
         fit of its own."""
-        exc = self.cfg.safety.beam_lag_min_excitation_m2ps2
-        lags = {m: beam_lag_s(p, exc) for m, p in self.monitor.lag_pairs.items()}
+        lags = self.monitor.lag_fits
         own = lags.get(mount)
         if own is None:
             return None

@@ -230,10 +230,8 @@ def test_an_exported_model_is_the_learner_row_only_where_it_can_be(tmp_path, cap
 def test_the_return_per_agent_is_the_team_return_at_every_fleet_size():
     """The team reward is the mean of the cars' rewards, so the held-out return already is per agent; dividing it by
     N again made a 100-car ring look 10x worse per car than a 10-car one (results/scalability_ring_onnx, first run)."""
-    exp = EXPERIMENTS["scalability"]
-    job = next(j for j in experiments.jobs_of(exp, SETTINGS, [1]) if j.agents == 100)
-    agg = {"return": {"mean": 344.6}, "episodes": 8, "collision_free_episodes": 8}
-    assert experiments.heldout_figures(agg, job)["return_per_agent"] == 344.6
+    agg = {"return": {"mean": 344.6}, "episodes": 8, "collision_free_episodes": 8}  # a 100-car ring's
+    assert experiments.heldout_figures(agg)["return_per_agent"] == 344.6
 
 
 def test_an_interrupted_training_run_stops_the_sweep_and_resumes_after(tmp_path, monkeypatch):

@@ -353,12 +353,12 @@ def run_job(job: Job) -> list[dict[str, Any]]:
                 print(f"  {job.scenario} {m.label} seed {job.seed}: {1e3 * delay:.0f} ms, loss {loss:g}: return "
                       f"{agg['return']['mean']:.1f}, {agg['collision_free_episodes']}/{agg['episodes']} collision-free "
                       f"({time.monotonic() - t0:.0f} s)", file=sys.stderr, flush=True)
-        rows.append({**base, "delay_s": delay, "loss": loss, **heldout_figures(agg, job)})
+        rows.append({**base, "delay_s": delay, "loss": loss, **heldout_figures(agg)})
     return rows
 
 
-def heldout_figures(agg: dict[str, Any], job: Job) -> dict[str, float | None]:
-    """A job's row from its held-out aggregate. The return is the team's, and the team reward is already the mean
+def heldout_figures(agg: dict[str, Any]) -> dict[str, float | None]:
+    """A row's figures from a held-out aggregate. The return is the team's, and the team reward is already the mean
     of the cars' rewards (`trainer.sim.rewards`), so it is the return per agent too: the one figure that compares
     fleets of different N (until 2026-12-22 `return_per_agent` divided it by N once more)."""
     def mean(key: str) -> float | None:

@@ -284,7 +284,7 @@ class CarBrain:
                 mon.inconsistent_until_s = mon.time_s + lim.inconsistent_hold_s
         else:
             mon.speed_window.clear()  # the integral needs every tick's acceleration
-        self._observe_repeats(sample)
+        self._observe_beams(sample)
         ranges = {m: r for m, r in sample.ranges_new.items()
                   if self.usable(sample, m) and not (m == "front" and mon.front_implausible())}
         if ranges:
@@ -295,7 +295,7 @@ class CarBrain:
                 self._relocalise(sample)
         self._log_odometer(s_before)
 
-    def _observe_repeats(self, sample: Sample) -> None:
+    def _observe_beams(self, sample: Sample) -> None:
         """Count each beam's bit-identical readings in a row while the car is told to move (the front beam's
         stuck check is the runtime's; a beam at its maximum repeats whenever nothing is in range), with the range
         the map predicts at the belief for the first of them and for the latest; and feed the lag check

@@ -580,6 +580,36 @@ def test_the_stored_mask_is_the_mask_of_its_own_step_across_resets():
     assert not all(torch.equal(rollout.mask[t], rollout.mask[0]) for t in range(45))  # the humans changed
 
 
+def test_staggered_starts_put_the_envs_out_of_phase_and_leave_the_cut_episodes_out():
+    """Every env starting at once would be at the same time of its episode in every rollout: the first episodes
+    are cut at (e + 1) / E of the horizon (truncations, bootstrapped), and only whole episodes are counted."""
+    torch.set_num_threads(1)
+
+    def first_ends(stagger: bool) -> tuple[list[int], int, int]:
+        args = small_args(scenario="testbed", algorithm="mappo", num_envs=4, num_steps=50, total_env_steps=4 * 50,
+                          stagger_starts=stagger, env_kwargs={"human_fraction": 0.0, "horizon_s": 1.0})
+        learner = ppo.Learner(args)
+        rollout, _ = learner.collect()
+        done = rollout.dones.reshape(50, 4) > 0.5
+        firsts = [int(done[:, e].nonzero()[0]) for e in range(4)]
+        return firsts, int(done.sum()), len(learner.episode_returns)
+
+    firsts, ended, counted = first_ends(True)
+    assert sorted(firsts) == [4, 9, 14, 19]  # cut after 5, 10, 15, 20 of the horizon's 20 steps
+    assert counted == ended - 4  # every env's first episode is left out of the statistics (one ran it whole)
+    firsts, ended, counted = first_ends(False)
+    assert firsts == [19, 19, 19, 19] and counted == ended
+
+
+def test_stagger_refuses_fractions_outside_the_horizon():
+    from marlcc.trainer.sim.env import FleetEnv, SimConfig
+
+    env = FleetEnv("testbed", SimConfig(num_envs=2, seed=0))
+    for bad in ([0.0, 0.5], [0.5, 1.5], [0.5]):
+        with pytest.raises(ValueError, match="fractions in"):
+            env.stagger(torch.tensor(bad))
+
+
 def test_a_policy_that_does_not_learn_the_lateral_channel_never_moves_it():
     """--no-learn-lateral: the env gets 0 on the lateral channel (the assist keeps the lane), the learned channel
     still trains, the log-probability ignores the lateral channel, and the checkpoint's actor does the same."""

@@ -95,6 +95,11 @@ class Args:
     continuing: bool = False
     """True: bootstrap through episode ends into the reset state (one continuing task). The default is episodic:
     a collision ends the return, only the time limit bootstraps (a crash then costs all the reward it forgoes)"""
+    stagger_starts: bool = True
+    """cut each env's first episode at a different point of the horizon ((e + 1) / E, shuffled; truncated and
+    bootstrapped like the horizon; first episodes are left out of the episode statistics), so the envs run out of
+    phase. Without it every env is at the same time of its episode in every rollout (64 steps of the ring's
+    1,200): each update fits one phase of the episode (the leader's dip, or the cruise after it)"""
     num_minibatches: int = 16
     """minibatches per epoch (over all learning agents' samples)"""
     update_epochs: int = 10
@@ -723,6 +728,12 @@ class Learner:
         self._noise = torch.zeros(e.num_envs, e.num_agents, e.action_dim, device=self.device)
         self._noise_age = torch.full((e.num_envs,), args.noise_hold_steps, dtype=torch.long, device=self.device)
         self._next = e.reset(seed=args.seed)
+        self._first_episode = torch.zeros(e.num_envs, dtype=torch.bool, device=self.device)
+        """[E] the env is in its staggered (cut) first episode, which the episode statistics leave out"""
+        if args.stagger_starts and hasattr(e, "stagger") and e.num_envs > 1:
+            order = torch.randperm(e.num_envs, generator=torch.Generator().manual_seed(args.seed + 2))
+            e.stagger((order.float() + 1.0) / e.num_envs)
+            self._first_episode[:] = True
         self._credit_seconds = 0.0
         self.pretrained = False
         self.init_source = "none"
@@ -921,14 +932,18 @@ class Learner:
 
     def _track_episodes(self, result: StepResult) -> None:
         self._running_return += result.team_reward
-        done = result.done.bool()
-        if done.any():
+        ended = result.done.bool()
+        if ended.any():
+            truncated = result.info.get("truncated")
+            cut = self._first_episode & (truncated.bool() if truncated is not None else ended)
+            self._first_episode &= ~ended
+            done = ended & ~cut
             self.episode_returns += self._running_return[done].tolist()
             for key, val in result.info.items():
                 if key.startswith("final_") and torch.is_tensor(val) and val.shape[:1] == done.shape \
-                        and val.dim() == 1:
+                        and val.dim() == 1 and bool(done.any()):
                     self.episode_infos.setdefault(key[len("final_"):], []).extend(val[done].float().tolist())
-            self._running_return[done] = 0.0
+            self._running_return[ended] = 0.0
 
     def update(self, rollout: Rollout, next_value: torch.Tensor) -> dict[str, float]:
         a = self.args

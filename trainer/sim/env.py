@@ -226,6 +226,8 @@ class FleetEnv:
         self.tick = 0
         self.comm_state = comms.empty(self.num_envs, self.num_agents, self.depth, self.device)
         self.state, self.params = self._fresh(self.num_envs)
+        self.horizon = torch.full((self.num_envs,), self.scenario.horizon_steps, dtype=torch.long, device=self.device)
+        """[E] the step at which each env's current episode is truncated (the scenario's horizon, or `stagger`'s)"""
         mask = ~(self.state.human | self.state.scripted)
         if hasattr(self, "learning_mask"):
             self.learning_mask.copy_(mask)  # in place: callers may hold the tensor
@@ -277,9 +279,21 @@ class FleetEnv:
             if isinstance(value, torch.Tensor):
                 value[idx] = getattr(params, name)
         comms.forget(self.comm_state, done)
+        self.horizon[idx] = self.scenario.horizon_steps
         self.learning_mask.copy_(~(self.state.human | self.state.scripted))  # in place: callers may hold it
 
     # ---------------------------------------------------------------- the API
+
+    def stagger(self, fractions: torch.Tensor) -> None:
+        """Truncate each env's current episode at `fractions[e]` (in (0, 1]) of the horizon instead of at its end;
+        the episodes after it run the whole horizon. A trainer that starts every env at once otherwise sees them
+        all at the same time of their episodes in every rollout, and fits one phase of the episode per update."""
+        fractions = torch.as_tensor(fractions, dtype=torch.float32, device=self.device)
+        if fractions.shape != (self.num_envs,) or not bool(((fractions > 0) & (fractions <= 1)).all()):
+            raise ValueError(f"stagger needs [{self.num_envs}] fractions in (0, 1], got shape "
+                             f"{tuple(fractions.shape)}")
+        steps = (fractions * self.scenario.horizon_steps).round().long().clamp(min=1)
+        self.horizon = torch.maximum(steps, self.state.t + 1)
 
     def default_actions(self) -> torch.Tensor:
         """Hold speed and lane: zero virtual acceleration (the assist keeps the lane when on)."""
@@ -331,7 +345,7 @@ class FleetEnv:
         self._respawn_exits()
         self._sense_and_believe()
         st.human_noise = torch.randn(st.human_noise.shape, generator=self.gen, device=self.device)
-        truncated = st.t >= sc.horizon_steps
+        truncated = st.t >= self.horizon
         terminated = ev["collided"].any(-1) if self.config.terminate_on_collision else torch.zeros_like(truncated)
         done = truncated | terminated
         info["private_cost"] = ev["private"]

@@ -503,6 +503,30 @@ def test_cli_train_resume_export_evaluate(tmp_path, capsys):
     assert report["scenario"] == "testbed" and report["aggregate"]["episodes"] == 2 and report["comm"] == {"loss": 0.2}
     assert report["episodes"][0]["spacing_error_rms_m"] is not None
     assert "collision-free" in capsys.readouterr().out
+    assert cli.main(["evaluate", "--checkpoint", str(run / "checkpoint.pt"), "--stochastic", "--episodes", "2",
+                     "--num-envs", "2", "--env", "horizon_s=1.0"]) == 0
+    assert "(stochastic: the training noise)" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="--stochastic .* give --checkpoint"):
+        cli.main(["evaluate", "--onnx", str(onnx_path), "--stochastic", "--episodes", "2"])
+
+
+def test_the_noisy_policy_holds_the_actors_own_noise_for_the_hold_steps():
+    """`evaluate --stochastic`: mean + std x noise, the noise held for `hold_steps` calls, seeded."""
+    torch.manual_seed(0)
+    actor = ppo.Actor(6, 2, init_log_std=-1.0, learn_lateral=False)
+    scale = torch.tensor([2.0, 1.0])
+    obs = torch.randn(3, 6)
+    noisy = evaluate.noisy_actor_policy(actor, scale, hold_steps=3, seed=4)
+    offsets = [(noisy(obs) - evaluate.actor_policy(actor, scale)(obs)) for _ in range(4)]
+    assert torch.equal(offsets[0], offsets[1]) and torch.equal(offsets[1], offsets[2])
+    assert not torch.allclose(offsets[2], offsets[3])
+    assert torch.all(offsets[0][..., 1] == 0.0)  # the lateral channel is not learned: no noise on it
+    std = math.exp(-1.0) * 2.0  # the actor's std, in physical units
+    assert 0.05 * std < float(offsets[0][..., 0].abs().mean()) < 3.0 * std
+    again = evaluate.noisy_actor_policy(actor, scale, hold_steps=3, seed=4)
+    assert torch.equal(again(obs) - evaluate.actor_policy(actor, scale)(obs), offsets[0])  # the same seed, the same
+    with pytest.raises(ValueError, match="hold_steps"):
+        evaluate.noisy_actor_policy(actor, scale, hold_steps=0, seed=4)
 
 
 @pytest.mark.slow

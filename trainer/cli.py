@@ -161,6 +161,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--comm", action="append", default=[], metavar="NAME=VALUE",
                     help="radio override at evaluation, e.g. --comm delay_mean_s=0.1 --comm loss=0.2 (repeatable; "
                          "trainer.sim.comms.CommConfig)")
+    ev.add_argument("--stochastic", action="store_true",
+                    help="with --checkpoint: the policy as it explores in training (its std, the noise held for "
+                         "the run's --noise-hold-steps) instead of its mean; the gap between the two shows how much "
+                         "a policy has adapted to its own exploration noise")
     ev.add_argument("--json", type=pathlib.Path, help="write per-episode and aggregated metrics here")
     ev.add_argument("--sumo", action="store_true",
                     help="judge in SUMO instead (ring scenario): the ONNX policy (and/or --controller cacc) against "
@@ -378,6 +382,9 @@ def cmd_evaluate(ns: argparse.Namespace) -> int:
 
     ns.env_kwargs = _parse_env_kwargs(ns.env_kwargs)
     ns.comm = _parse_env_kwargs(ns.comm)
+    if ns.stochastic and (ns.checkpoint is None or ns.sumo):
+        raise SystemExit("marlcc-train evaluate: --stochastic is a checkpoint's exploring policy in this simulator: "
+                         "give --checkpoint, without --sumo")
     if ns.sumo:
         from marlcc.trainer import sumo_judge
 

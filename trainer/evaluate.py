@@ -89,6 +89,25 @@ def actor_policy(actor: torch.nn.Module, action_scale: torch.Tensor) -> Policy:
     return act
 
 
+def noisy_actor_policy(actor, action_scale: torch.Tensor, hold_steps: int, seed: int) -> Policy:
+    """The actor as it explores in training: its mean plus its own std times standard normal noise redrawn
+    every `hold_steps` calls (`--noise-hold-steps`), through the safety layer, in physical units. Seeded."""
+    if hold_steps < 1:
+        raise ValueError(f"hold_steps must be >= 1, got {hold_steps}")
+    gen = torch.Generator().manual_seed(seed)
+    held: dict[str, Any] = {"noise": None, "age": hold_steps}
+
+    def act(obs: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            dist = actor.dist(obs)
+            if held["noise"] is None or held["age"] >= hold_steps or held["noise"].shape != dist.mean.shape:
+                held["noise"], held["age"] = torch.randn(dist.mean.shape, generator=gen), 0
+            held["age"] += 1
+            action = dist.mean + dist.stddev * held["noise"] * actor.learned
+            return actor.constrain(obs, action) * action_scale
+    return act
+
+
 def onnx_policy(path: str, action_scale: torch.Tensor | None = None) -> Policy:
     """An exported model through onnxruntime (layout-checked), in physical units."""
     from marlcc.shared import policy_meta
@@ -195,7 +214,13 @@ def evaluate_cli(ns: argparse.Namespace) -> dict[str, Any]:
                     num_agents=ns.num_agents, seed=ns.seed, no_belief=no_belief, no_dgc=no_dgc,
                     env_kwargs=ns.env_kwargs, comm=getattr(ns, "comm", {}) or {})
     env = ppo.make_env(args)
-    if ns.checkpoint is not None:
+    if getattr(ns, "stochastic", False) and ns.checkpoint is None:
+        raise ValueError("--stochastic evaluates a checkpoint's exploring policy: give --checkpoint")
+    if ns.checkpoint is not None and getattr(ns, "stochastic", False):
+        policy = noisy_actor_policy(ppo.actor_from_checkpoint(ckpt), env.action_scale, trained.noise_hold_steps,
+                                    ns.seed)
+        source += " (stochastic: the training noise)"
+    elif ns.checkpoint is not None:
         policy = actor_policy(ppo.actor_from_checkpoint(ckpt), env.action_scale)
     elif ns.onnx is not None:
         policy = onnx_policy(str(ns.onnx), env.action_scale)

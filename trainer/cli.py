@@ -437,7 +437,10 @@ def cmd_export(ns: argparse.Namespace) -> int:
 
     # ppo.make_env always trains with the simulator's lane-keeping assist on (SimConfig default)
     interface = PolicyInterface("raw" if a.no_dgc else "virtual_control", "raw" if a.no_belief else "belief", True)
-    training = ckpt.get("provenance") or {"algorithm": a.algorithm, "note": "checkpoint written before provenance"}
+    training = dict(ckpt.get("provenance")
+                    or {"algorithm": a.algorithm, "note": "checkpoint written before provenance"})
+    if a.algorithm != "maddpg":  # a run from before --stagger-starts existed started its envs together
+        training.setdefault("stagger_starts", bool(ckpt["args"].get("stagger_starts", False)))
     path = export.export_actor(actor, ns.out, a.scenario, label, ckpt["action_scale"], interface=interface,
                                training=training)
     print(f"wrote {path} ({path.stat().st_size:,} bytes)")

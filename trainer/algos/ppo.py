@@ -1086,7 +1086,7 @@ class Learner:
                 "iterations": self.iteration, "scenario": a.scenario, "env_kwargs": dict(a.env_kwargs),
                 "pretraining": a.pretrain_controller if self.pretrained and a.pretrain_controller else "none",
                 "init_from": self.init_source, "gamma": a.gamma, "init_log_std": a.init_log_std,
-                "noise_hold_steps": a.noise_hold_steps, "policy_rate_hz": 20,
+                "noise_hold_steps": a.noise_hold_steps, "stagger_starts": a.stagger_starts, "policy_rate_hz": 20,
                 "safety_layer": self.agent.actor.safety.config() if self.agent.actor.safety is not None else "none"}
 
     def init_from(self, ckpt: dict[str, Any], source: str = "checkpoint") -> None:

@@ -496,7 +496,7 @@ def test_cli_train_resume_export_evaluate(tmp_path, capsys):
     training = json.loads(meta[policy_meta.TRAINING])
     assert training["pretraining"] == "none" and training["init_from"] == "none"
     assert training["frames"] == 128 and training["algorithm"] == "marlcc" and training["credit"].startswith("shapley")
-    assert training["stagger_starts"] is True  # the default: the envs run out of phase
+    assert training["stagger_starts"] is False  # the default: every env starts at once
     report_path = tmp_path / "eval.json"
     assert cli.main(["evaluate", "--onnx", str(onnx_path), "--episodes", "2", "--num-envs", "2",
                      "--env", "horizon_s=1.0", "--comm", "loss=0.2", "--json", str(report_path)]) == 0

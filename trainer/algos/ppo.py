@@ -95,11 +95,13 @@ class Args:
     continuing: bool = False
     """True: bootstrap through episode ends into the reset state (one continuing task). The default is episodic:
     a collision ends the return, only the time limit bootstraps (a crash then costs all the reward it forgoes)"""
-    stagger_starts: bool = True
+    stagger_starts: bool = False
     """cut each env's first episode at a different point of the horizon ((e + 1) / E, shuffled; truncated and
     bootstrapped like the horizon; first episodes are left out of the episode statistics), so the envs run out of
     phase. Without it every env is at the same time of its episode in every rollout (64 steps of the ring's
-    1,200): each update fits one phase of the episode (the leader's dip, or the cruise after it)"""
+    1,200) and each update fits one phase of the episode. Off by default: on the ring it halved the frames to a
+    validation return of 300 (2 seeds) but not the final return, and on the testbed (1 seed) it ended 5 % lower
+    (README, "Why ring runs peak and decline"); the shipped ring model trained with it"""
     num_minibatches: int = 16
     """minibatches per epoch (over all learning agents' samples)"""
     update_epochs: int = 10

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import pathlib
@@ -259,3 +260,18 @@ def test_an_interrupted_training_run_stops_the_sweep_and_resumes_after(tmp_path,
     assert experiments.train(job) == experiments.run_dir_of(job)  # resumed to the end of its budget
     import torch
     assert torch.load(ckpt, weights_only=False)["iteration"] == 2
+
+
+def test_a_finished_run_trained_with_other_settings_is_not_reused(tmp_path):
+    """A finished run is found by its folder name; a sweep with other --train-arg flags in the same runs root would
+    have taken it as its own. It is refused, naming the setting, and the same settings still reuse it."""
+    settings = Settings(budget=128, runs_root=tmp_path, envs=4, steps=16, eval_every=1, val_episodes=2,
+                        eval_episodes=2, env=(("testbed", "horizon_s", 1.0),))
+    job = next(j for j in experiments.jobs_of(EXPERIMENTS["credit"], settings, [1], methods=["team reward"]))
+    run_dir = experiments.train(job)
+    again = next(j for j in experiments.jobs_of(EXPERIMENTS["credit"], dataclasses.replace(
+        settings, train_args=("--gamma=0.9",)), [1], methods=["team reward"]))
+    assert experiments.run_dir_of(again) == run_dir
+    with pytest.raises(RuntimeError, match=r"'gamma': \(0.995, 0.9\).*own --runs-root"):
+        experiments.train(again)
+    assert experiments.train(job) == run_dir  # the same settings: reused

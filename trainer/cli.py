@@ -254,9 +254,22 @@ def _raise_interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
 
 
-def cmd_train(ns: argparse.Namespace, out: TextIO = sys.stderr) -> int:
-    import torch
+def settings_diff(args: Any, saved: dict[str, Any]) -> dict[str, tuple[Any, Any]]:
+    """The training settings in which `args` (ppo.Args) differ from a checkpoint's saved args, as {name: (saved,
+    now)}; fields added since the checkpoint take their defaults, and RESUMABLE_CHANGES do not count."""
+    from marlcc.trainer.algos import ppo
 
+    now = dataclasses.asdict(args)
+    before = {**dataclasses.asdict(ppo.Args()), **saved}
+    return {k: (before[k], v) for k, v in now.items() if before[k] != v and k not in RESUMABLE_CHANGES}
+
+
+def train_settings(argv: list[str]) -> Any:
+    """The ppo.Args a `marlcc-train train ...` command line trains with."""
+    return _train_args(build_parser().parse_args(argv))
+
+
+def _train_args(ns: argparse.Namespace) -> Any:
     from marlcc.trainer.algos import ppo
 
     fields = {f.name for f in dataclasses.fields(ppo.Args)}
@@ -270,16 +283,22 @@ def cmd_train(ns: argparse.Namespace, out: TextIO = sys.stderr) -> int:
     values["comm"] = _parse_env_kwargs(ns.comm)
     if values.get("total_env_steps") is None:
         values.pop("total_env_steps")
-    args = ppo.Args(**values)
+    return ppo.Args(**values)
+
+
+def cmd_train(ns: argparse.Namespace, out: TextIO = sys.stderr) -> int:
+    import torch
+
+    from marlcc.trainer.algos import ppo
+
+    args = _train_args(ns)
     run_dir = ns.run_dir or ns.runs_root / args.run_name
     ckpt_path = run_dir / "checkpoint.pt"
     if ckpt_path.exists() and not ns.resume:
         raise SystemExit(f"marlcc-train: {ckpt_path} exists; pass --resume to continue it or choose --run-dir")
     ckpt = torch.load(ckpt_path, weights_only=False) if ns.resume and ckpt_path.exists() else None
     if ckpt is not None:
-        now = dataclasses.asdict(args)
-        before = {**dataclasses.asdict(ppo.Args()), **ckpt["args"]}  # fields added since take their defaults
-        diff = {k: (before[k], v) for k, v in now.items() if before[k] != v and k not in RESUMABLE_CHANGES}
+        diff = settings_diff(args, ckpt["args"])
         if diff:
             raise SystemExit(f"marlcc-train: --resume with different settings {diff} (checkpoint, now)")
     run_dir.mkdir(parents=True, exist_ok=True)

@@ -257,6 +257,10 @@ def train(job: Job) -> pathlib.Path:
         from marlcc.trainer.algos import ppo
 
         if state["iteration"] >= ppo.Args(**state["args"]).num_iterations:
+            diff = cli.settings_diff(cli.train_settings(train_argv(job, run_dir, resume=True)), state["args"])
+            if diff:
+                raise RuntimeError(f"{run_dir} finished with other training settings {diff} (run, this sweep): "
+                                   "give this sweep its own --runs-root")
             return run_dir
     code = cli.main(train_argv(job, run_dir, resume=ckpt.exists()))
     if code == cli.INTERRUPTED_EXIT:

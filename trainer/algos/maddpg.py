@@ -236,6 +236,8 @@ class Learner:
         self.episode_infos: dict[str, list[float]] = {}
         """the env's `final_*` summaries of those episodes"""
         self._running_return = torch.zeros(e.num_envs, device=self.device)
+        self._first_episode = torch.zeros(e.num_envs, dtype=torch.bool, device=self.device)
+        """[E] PPO's staggered first episodes (ppo.Learner._track_episodes); MADDPG starts its envs together"""
         self._next = e.reset(seed=args.seed)
         self.init_source = "none"
 

@@ -214,14 +214,16 @@ def evaluate_cli(ns: argparse.Namespace) -> dict[str, Any]:
                     num_agents=ns.num_agents, seed=ns.seed, no_belief=no_belief, no_dgc=no_dgc,
                     env_kwargs=ns.env_kwargs, comm=getattr(ns, "comm", {}) or {})
     env = ppo.make_env(args)
-    if getattr(ns, "stochastic", False) and ns.checkpoint is None:
+    stochastic = getattr(ns, "stochastic", False)
+    if stochastic and ns.checkpoint is None:
         raise ValueError("--stochastic evaluates a checkpoint's exploring policy: give --checkpoint")
-    if ns.checkpoint is not None and getattr(ns, "stochastic", False):
-        policy = noisy_actor_policy(ppo.actor_from_checkpoint(ckpt), env.action_scale, trained.noise_hold_steps,
-                                    ns.seed)
-        source += " (stochastic: the training noise)"
-    elif ns.checkpoint is not None:
-        policy = actor_policy(ppo.actor_from_checkpoint(ckpt), env.action_scale)
+    if ns.checkpoint is not None:
+        actor = ppo.actor_from_checkpoint(ckpt)
+        if stochastic:
+            policy = noisy_actor_policy(actor, env.action_scale, trained.noise_hold_steps, ns.seed)
+            source += " (stochastic: the training noise)"
+        else:
+            policy = actor_policy(actor, env.action_scale)
     elif ns.onnx is not None:
         policy = onnx_policy(str(ns.onnx), env.action_scale)
     elif ns.controller == "barrier":

@@ -940,11 +940,12 @@ class Learner:
             cut = self._first_episode & (truncated.bool() if truncated is not None else ended)
             self._first_episode &= ~ended
             done = ended & ~cut
-            self.episode_returns += self._running_return[done].tolist()
-            for key, val in result.info.items():
-                if key.startswith("final_") and torch.is_tensor(val) and val.shape[:1] == done.shape \
-                        and val.dim() == 1 and bool(done.any()):
-                    self.episode_infos.setdefault(key[len("final_"):], []).extend(val[done].float().tolist())
+            if done.any():
+                self.episode_returns += self._running_return[done].tolist()
+                for key, val in result.info.items():
+                    if key.startswith("final_") and torch.is_tensor(val) and val.shape[:1] == done.shape \
+                            and val.dim() == 1:
+                        self.episode_infos.setdefault(key[len("final_"):], []).extend(val[done].float().tolist())
             self._running_return[ended] = 0.0
 
     def update(self, rollout: Rollout, next_value: torch.Tensor) -> dict[str, float]:

@@ -164,7 +164,9 @@ def test_fleet_imu_garbage_brings_a_controlled_stop(tmp_path, time_mode):
     trace = np.load(run_dir / "trace.npz")
     t = trace["t"] - trace["t"][0]
     speed = trace["x"][:, 0, 3]
-    assert speed[(t > 1.0) & (t < 4.0)].min() > 0.3  # driving before the fault
+    # driving before the fault; the start itself is not timed: the car moved off 0.40-0.50 s into a quiet run
+    # and later under CI load (0.29 m/s at 1.0 s once), it reaches 0.68 m/s by 2 s
+    assert speed[(t > 2.5) & (t < 4.0)].min() > 0.3
     assert speed[(t > 6.0) & (t < 8.0)].max() < 0.05  # stopped while the IMU talks garbage
     assert speed[t > 11.0].max() > 0.3  # and on its way again after it
 

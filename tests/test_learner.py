@@ -511,6 +511,24 @@ def test_cli_train_resume_export_evaluate(tmp_path, capsys):
         cli.main(["evaluate", "--onnx", str(onnx_path), "--stochastic", "--episodes", "2"])
 
 
+def test_the_exploration_schedule_lowers_the_noise_the_learner_samples_with():
+    """--final-log-std: the upper log-std bound falls linearly from the initial log-std to the final value over
+    the budget; the learner's rollouts sample with it and report it; without it the bounds are the configured."""
+    args = small_args(init_log_std=-2.0, final_log_std=-4.0)  # 12 iterations
+    assert ppo.log_std_bounds_at(args, 0) == (-5.0, -2.0)
+    assert ppo.log_std_bounds_at(args, 6) == pytest.approx((-5.0, -3.0))
+    assert ppo.log_std_bounds_at(args, 12) == pytest.approx((-5.0, -4.0))
+    assert ppo.log_std_bounds_at(args, 20) == pytest.approx((-5.0, -4.0))  # a resumed run past the budget stays
+    assert ppo.log_std_bounds_at(small_args(), 6) == (-5.0, 0.0)
+    with pytest.raises(ValueError, match="below the lower log-std bound"):
+        small_args(final_log_std=-6.0)
+    learner = ppo.Learner(small_args(init_log_std=-2.0, final_log_std=-4.0), env=LinePlatoon(seed=3))
+    stds = [learner.iterate()["policy_std"] for _ in range(7)]
+    assert stds[0] == pytest.approx(math.exp(-2.0), rel=0.05)  # the learned log-std starts at -2.0: not capped
+    assert stds[6] == pytest.approx(math.exp(-2.0 - 2.0 * 6 / 12), rel=1e-6)  # capped at -3.0 after 6 of 12
+    assert learner.provenance()["final_log_std"] == -4.0
+
+
 def test_the_noisy_policy_holds_the_actors_own_noise_for_the_hold_steps():
     """`evaluate --stochastic`: mean + std x noise, the noise held for `hold_steps` calls, seeded."""
     torch.manual_seed(0)

@@ -81,7 +81,7 @@ def _add_args_options(parser: argparse.ArgumentParser) -> None:
             parser.add_argument(flag, dest=f.name, type=type(default[0]), nargs="+", default=default, help=help_)
         elif default is None:  # optional fields: their annotation names the type
             kind = {"target_kl": float, "num_agents": int, "pretrain_controller": str,
-                    "init_log_std_lateral": float}[f.name]
+                    "init_log_std_lateral": float, "final_log_std": float}[f.name]
             parser.add_argument(flag, dest=f.name, type=kind, default=None, help=help_)
         else:
             kind = type(default)

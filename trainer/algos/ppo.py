@@ -131,6 +131,12 @@ class Args:
     holds the lane, so lateral exploration mostly touches walls"""
     log_std_bounds: tuple[float, float] = (-5.0, 0.0)
     """the policy's log standard deviation is clamped to this range"""
+    final_log_std: float | None = None
+    """anneal the exploration (PPO learners): the upper log-std bound goes linearly from the initial log-std
+    (the larger of init_log_std and init_log_std_lateral) at the first iteration to this value at the end of the
+    budget (None: no schedule, log_std_bounds only). The exported policy is the mean, and the mean adapts to the
+    noise it trained under: on the ring a checkpoint trained at std 0.094 scored 319 deterministic, 225 with
+    that noise, 307 with std 0.03; the schedule ends training near the noise-free policy it exports"""
     learn_lateral: bool = True
     """the policy learns the lateral channel (a residual on the lane-keeping assist); --no-learn-lateral fixes it
     at 0 (mean, noise, log-probability and entropy), so the assist alone keeps the lane and the policy learns the
@@ -257,6 +263,9 @@ class Args:
         self.maddpg_hidden = tuple(int(x) for x in self.maddpg_hidden)
         if len(self.log_std_bounds) != 2 or self.log_std_bounds[0] >= self.log_std_bounds[1]:
             raise ValueError(f"log_std_bounds must be (low, high) with low < high, got {self.log_std_bounds}")
+        if self.final_log_std is not None and not self.log_std_bounds[0] <= self.final_log_std:
+            raise ValueError(f"final_log_std {self.final_log_std} is below the lower log-std bound "
+                             f"{self.log_std_bounds[0]}")
         if self.q_form not in ActionCritic.FORMS:
             raise ValueError(f"q_form {self.q_form!r}: choose one of {ActionCritic.FORMS}")
         if self.shapley_neighbourhood < 1:
@@ -519,6 +528,18 @@ class Actor(nn.Module):
         mean = self.mean(obs)
         std = self.log_std.clamp(*self.log_std_bounds).exp()
         return torch.distributions.Normal(mean, std.expand_as(mean))
+
+
+def log_std_bounds_at(args: Args, iteration: int) -> tuple[float, float]:
+    """The log-std clamp of an iteration: args.log_std_bounds, its upper end lowered by the final_log_std
+    schedule (linear from the initial log-std at iteration 0 to final_log_std at num_iterations)."""
+    low, high = args.log_std_bounds
+    if args.final_log_std is None:
+        return low, high
+    start = max(args.init_log_std, args.init_log_std if args.init_log_std_lateral is None else
+                args.init_log_std_lateral)
+    frac = min(1.0, iteration / max(1, args.num_iterations))
+    return low, max(low, min(high, start + (args.final_log_std - start) * frac))
 
 
 class Critic(nn.Module):
@@ -1020,7 +1041,7 @@ class Learner:
             out["value_clipfrac_first"] = stats["value_clipfrac"][0]
         out["minibatches"] = float(len(stats["policy_loss"]))
         out["early_stop"] = float(stop)
-        out["policy_std"] = self.agent.actor.log_std.clamp(*a.log_std_bounds).exp().mean().item()
+        out["policy_std"] = self.agent.actor.log_std.clamp(*self.agent.actor.log_std_bounds).exp().mean().item()
         var_y = b_ret.var(0)
         residual = (b_ret - rollout.values[sel]).var(0)
         ev = torch.where(var_y > 0, 1 - residual / var_y.clamp(min=1e-12), torch.full_like(var_y, float("nan")))
@@ -1037,6 +1058,7 @@ class Learner:
         if a.anneal_lr:
             frac = 1.0 - self.iteration / max(1, a.num_iterations)
             self.optimizer.param_groups[0]["lr"] = frac * a.learning_rate
+        self.agent.actor.log_std_bounds = log_std_bounds_at(a, self.iteration)
         t0 = time.perf_counter()
         self._credit_seconds = 0.0
         rollout, next_value = self.collect()
@@ -1089,6 +1111,7 @@ class Learner:
                 "iterations": self.iteration, "scenario": a.scenario, "env_kwargs": dict(a.env_kwargs),
                 "pretraining": a.pretrain_controller if self.pretrained and a.pretrain_controller else "none",
                 "init_from": self.init_source, "gamma": a.gamma, "init_log_std": a.init_log_std,
+                "final_log_std": a.final_log_std,
                 "noise_hold_steps": a.noise_hold_steps, "stagger_starts": a.stagger_starts, "policy_rate_hz": 20,
                 "safety_layer": self.agent.actor.safety.config() if self.agent.actor.safety is not None else "none"}
 

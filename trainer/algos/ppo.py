@@ -133,10 +133,11 @@ class Args:
     """the policy's log standard deviation is clamped to this range"""
     final_log_std: float | None = None
     """anneal the exploration (PPO learners): the upper log-std bound goes linearly from the initial log-std
-    (the larger of init_log_std and init_log_std_lateral) at the first iteration to this value at the end of the
-    budget (None: no schedule, log_std_bounds only). The exported policy is the mean, and the mean adapts to the
-    noise it trained under: on the ring a checkpoint trained at std 0.094 scored 319 deterministic, 225 with
-    that noise, 307 with std 0.03; the schedule ends training near the noise-free policy it exports"""
+    (the larger of init_log_std and init_log_std_lateral, also with --no-learn-lateral: a -3.0 longitudinal
+    log-std under the lateral's -2.3 is first capped at 41 % of the budget for a final -4.0) at the first
+    iteration to this value at the end of the budget (None: no schedule, log_std_bounds only). The exported
+    policy is the mean, and the mean adapts to the noise it trained under: on the ring a checkpoint trained at
+    std 0.094 scored 319 deterministic, 225 with that noise, 307 with std 0.03"""
     learn_lateral: bool = True
     """the policy learns the lateral channel (a residual on the lane-keeping assist); --no-learn-lateral fixes it
     at 0 (mean, noise, log-probability and entropy), so the assist alone keeps the lane and the policy learns the

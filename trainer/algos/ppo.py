@@ -137,7 +137,8 @@ class Args:
     log-std under the lateral's -2.3 is first capped at 41 % of the budget for a final -4.0) at the first
     iteration to this value at the end of the budget (None: no schedule, log_std_bounds only). The exported
     policy is the mean, and the mean adapts to the noise it trained under: on the ring a checkpoint trained at
-    std 0.094 scored 319 deterministic, 225 with that noise, 307 with std 0.03"""
+    std 0.094 scored 319 deterministic, 225 with that noise, 307 with std 0.03. Annealed to -4.0 it did not stop
+    the ring's decline (seeds 3 and 4; README, "Why ring runs peak and decline")"""
     learn_lateral: bool = True
     """the policy learns the lateral channel (a residual on the lane-keeping assist); --no-learn-lateral fixes it
     at 0 (mean, noise, log-probability and entropy), so the assist alone keeps the lane and the policy learns the
@@ -537,8 +538,7 @@ def log_std_bounds_at(args: Args, iteration: int) -> tuple[float, float]:
     low, high = args.log_std_bounds
     if args.final_log_std is None:
         return low, high
-    start = max(args.init_log_std, args.init_log_std if args.init_log_std_lateral is None else
-                args.init_log_std_lateral)
+    start = max(x for x in (args.init_log_std, args.init_log_std_lateral) if x is not None)
     frac = min(1.0, iteration / max(1, args.num_iterations))
     return low, max(low, min(high, start + (args.final_log_std - start) * frac))
 

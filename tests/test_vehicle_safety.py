@@ -413,6 +413,45 @@ def test_a_gyro_offset_makes_the_estimator_inconsistent_within_about_a_second():
     assert ticks <= 25, ticks
 
 
+def gyro_offset_bouts(bouts: int, **safety) -> tuple[CarBrain, list[bool]]:
+    """A car on a straight at 0.8 m/s whose gyro reads +0.3 rad/s off for 1.5 s, then right for 4 s (longer than
+    the 2 s hold), `bouts` times: a fault that comes back after every stop (a steering trim reads the same
+    way: the car turns where the command does not). Returns the brain and, per bout, whether the estimator
+    was consistent again at its end."""
+    b = brain(**safety)
+    b.estimator.reset(np.array([0.3, 0.0, 0.0, 0.8, 0.0]), np.diag([1e-4, 1e-4, 1e-4, 1e-4, 1e-4]))
+    straight = dict(imu_accel_xy=[0.0, 0.0], imu_age_s=0.01, ranges_age_s=0.05, device_health=dict(ALL_OK))
+    consistent_after = []
+    for _ in range(bouts):
+        for gyro, ticks in ((0.3, 30), (0.003, 80)):
+            for _ in range(ticks):
+                b.applied = np.array([0.8, 0.0])
+                b.estimate(0.05, Sample(imu_gyro_z=gyro, **straight))
+        consistent_after.append(b.guard_inputs(Sample(**straight)).estimator_consistent)
+    return b, consistent_after
+
+
+def test_an_inconsistency_that_comes_back_after_every_stop_latches_the_stop():
+    """Stop and retry is right for a passing fault, not for a motor or IMU that answers wrongly every time: a
+    steering trim of 0.05 rad stopped car 2 four times and its fifth start ended in the wall (fault matrix,
+    motor:wrong). The third inconsistency stop within 30 s latches; the car stays stopped though the IMU agrees."""
+    guard = SafetyGuard(LIM, TOY_CAR)
+    b, consistent = gyro_offset_bouts(2)
+    assert consistent == [True, True] and b.monitor.inconsistent_events == 2
+    inputs = b.guard_inputs(Sample(device_health=dict(ALL_OK)))  # two: it may retry (once the ranges place it)
+    assert not inputs.inconsistent_latched and guard.reason_to_stop(inputs) == "pose_suspect"
+    b, consistent = gyro_offset_bouts(3)
+    assert consistent == [True, True, True] and b.monitor.inconsistent_events == 3
+    inputs = b.guard_inputs(Sample(device_health=dict(ALL_OK)))
+    assert inputs.inconsistent_latched and guard.reason_to_stop(inputs) == "inconsistent_latched"
+    assert b.monitor.view()["inconsistent_latched"]
+    # 0 turns the latch off; events spread wider than the window do not latch
+    for bouts, safety in ((4, {"inconsistent_latch_events": 0}), (3, {"inconsistent_latch_window_s": 10.0})):
+        b, _ = gyro_offset_bouts(bouts, **safety)
+        assert b.monitor.inconsistent_events == bouts
+        assert not b.guard_inputs(Sample(device_health=dict(ALL_OK))).inconsistent_latched
+
+
 def drive_a_chicane(gyro_offset_radps: float, seconds: float = 8.0) -> int:
     """A car at 0.9 m/s told to reverse its curvature every second (+-1.5 1/m: the policy's commands through the
     oval's chicane reach 1.1-1.9 1/m); its yaw rate follows the command through a yaw lag 30 % slower than the

@@ -15,7 +15,9 @@ What the brain adds for safety (`SafetyMonitor`), from the car's own sensors and
   and it keeps no lane; so is one whose readings lag the map's prediction at the belief by more than
   safety.beam_lag_max_s relative to the car's other beams (a late beam: `relative_lag`);
 - estimator consistency: IMU updates rejected tick after tick (a stuck or wrong IMU, or a car that does not
-  move as commanded: a dead motor) -> `estimator_inconsistent`, held for `inconsistent_hold_s`;
+  move as commanded: a dead motor) -> `estimator_inconsistent`, held for `inconsistent_hold_s`; begun
+  `inconsistent_latch_events` times within `inconsistent_latch_window_s`, the stop latches
+  (`inconsistent_latched`, `SafetyMonitor.note_inconsistent`) until the runtime restarts;
 - actuator faults: while motor writes fail the prediction stops trusting the command (the Maestro holds
   its last target until its serial timeout, then neutral) and the speed variance grows;
 - zero-speed odometry: commanded speed 0 for `zero_speed_after_s` and a quiet IMU (or none to ask) pin the
@@ -155,6 +157,10 @@ class SafetyMonitor:
     range_obstacle_m: float | None = None
     range_closing_mps: float = 0.0
     inconsistent_events: int = 0
+    inconsistent_starts: deque = field(default_factory=deque)
+    """Times at which the estimator_inconsistent stops of the latch window began."""
+    latched_s: float | None = None
+    """When the inconsistency stop latched (None: it has not)."""
     inconsistent_reasons: dict = field(default_factory=dict)
     """Check -> ticks it failed while the estimator was judged inconsistent (accel, gyro, accel_bias, yaw_bias,
     speed_unbacked, imu_gated): which of the IMU checks stops a car."""
@@ -199,6 +205,18 @@ class SafetyMonitor:
         self.suspect_from_m = None
         self.through_wall.clear()
 
+    def note_inconsistent(self, latch_events: int, window_s: float) -> bool:
+        """An estimator_inconsistent stop begins now; True when it is the one that latches the stop (the
+        latch_events-th within window_s; latch_events 0: never)."""
+        self.inconsistent_events += 1
+        self.inconsistent_starts.append(self.time_s)
+        while self.inconsistent_starts and self.inconsistent_starts[0] < self.time_s - window_s:
+            self.inconsistent_starts.popleft()
+        if self.latched_s is None and 0 < latch_events <= len(self.inconsistent_starts):
+            self.latched_s = self.time_s
+            return True
+        return False
+
     def front_implausible(self) -> bool:
         n = len(self.through_wall)
         return n >= THROUGH_WALL_WINDOW // 2 and 3 * sum(self.through_wall) > 2 * n
@@ -208,6 +226,7 @@ class SafetyMonitor:
                 "wall_max_m": round(self.wall_max_m, 3), "front_implausible": self.front_implausible(),
                 "estimator_consistent": self.time_s >= self.inconsistent_until_s,
                 "inconsistent_events": self.inconsistent_events,
+                "inconsistent_latched": self.latched_s is not None,
                 "inconsistent_reasons": dict(self.inconsistent_reasons),
                 "pose_suspect": self.suspect_from_m is not None, "beams_delayed": sorted(self.delayed),
                 "beam_lag_peak_s": {m: round(v, 3) for m, v in sorted(self.lag_peak.items())},
@@ -276,7 +295,7 @@ class CarBrain:
             mon.imu_rejects_in_row = mon.imu_rejects_in_row + 1 if reasons else 0
             if mon.imu_rejects_in_row >= lim.imu_reject_ticks:
                 if mon.time_s >= mon.inconsistent_until_s:
-                    mon.inconsistent_events += 1
+                    mon.note_inconsistent(lim.inconsistent_latch_events, lim.inconsistent_latch_window_s)
                 for r in reasons:
                     mon.inconsistent_reasons[r] = mon.inconsistent_reasons.get(r, 0) + 1
                 if mon.suspect_from_m is None:  # from before the checks could see it (the 1-s means, 4 ticks)
@@ -665,6 +684,7 @@ class CarBrain:
                                           and m not in mon.delayed for d in lateral),
             actuator_ok=sample.actuator_ok,
             estimator_consistent=mon.time_s >= mon.inconsistent_until_s,
+            inconsistent_latched=mon.latched_s is not None,
             pose_verified=mon.suspect_from_m is None,
             starting="starting" in sample.device_health.values(),
         )

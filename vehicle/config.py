@@ -271,6 +271,13 @@ class SafetySection:
     tick by tick; the integral does not (a turn-on bias of 0.02 m/s^2 adds 0.04 m/s over the window)."""
     inconsistent_hold_s: float = 2.0
     """The estimator_inconsistent stop holds this long after the IMU agrees again."""
+    inconsistent_latch_events: int = 3
+    """This many estimator_inconsistent stops begun within inconsistent_latch_window_s latch the stop
+    (`inconsistent_latched`): the car stays stopped until the runtime restarts. A motor or IMU that answers
+    wrongly again after each stop is not a passing fault (a steering trim of 0.05 rad: stop, retry, stop, ...
+    until one retry ended in the wall). 0: never latch."""
+    inconsistent_latch_window_s: float = 30.0
+    """The window over which inconsistent_latch_events are counted."""
     zero_speed_after_s: float = 1.0
     """Commanded speed 0 for this long and a quiet IMU (or none to ask): the belief takes speed and yaw rate 0."""
     quiet_gyro_radps: float = 0.05
@@ -462,7 +469,7 @@ def validate(cfg: CarConfig) -> CarConfig:
     _require(cfg.policy.controller != "policy" or bool(cfg.policy.path), "policy.path",
              "required when policy.controller = 'policy'")
     for f in fields(SafetySection):
-        if f.name in ("imu_frozen_samples", "beam_lag_max_s"):
+        if f.name in ("imu_frozen_samples", "beam_lag_max_s", "inconsistent_latch_events"):
             _require(getattr(cfg.safety, f.name) >= 0, f"safety.{f.name}", "must be >= 0 (0: off)")
         else:
             _require(getattr(cfg.safety, f.name) > 0, f"safety.{f.name}", "must be > 0")

@@ -7,12 +7,14 @@ In order (the first that applies names the guard state):
    order: a device has not yet shown its rate for a whole window after start-up (`starting`); the last
    motor write failed or was late (`actuator_fault`); the estimator is invalid
    (`max_position_std_m`) or inconsistent with the IMU (`estimator_inconsistent`: IMU updates rejected
-   tick after tick), and after that until its ranges place it again, re-localised or verified in place
-   (`pose_suspect`: the belief may have run on while the car stood; driving on it took a car 0.9 m off
-   its place for 13 s, and one into a wall); the IMU is stale or unhealthy (`imu_stale`, `imu_fault`: wrong
-   rate, frozen, garbage); no healthy side or angled beam to keep the lane with (`ranges_stale`,
-   `ranges_fault`); the front beam unhealthy for longer than `front_degraded_s` (`front_fault`); before
-   that the car crawls at `front_degraded_speed_mps` (`front_degraded`);
+   tick after tick; `inconsistent_latched` once that stop began `inconsistent_latch_events` times within
+   `inconsistent_latch_window_s`: the car then stays stopped until the runtime restarts), and after that
+   until its ranges place it again, re-localised or verified in place (`pose_suspect`: the belief may have
+   run on while the car stood; driving on it took a car 0.9 m off its place for 13 s, and one into a wall);
+   the IMU is stale or unhealthy (`imu_stale`, `imu_fault`: wrong rate, frozen, garbage); no healthy side
+   or angled beam to keep the lane with (`ranges_stale`, `ranges_fault`); the front beam unhealthy for
+   longer than `front_degraded_s` (`front_fault`); before that the car crawls at `front_degraded_speed_mps`
+   (`front_degraded`);
 3. collision braking, whatever the state, set-point 0 at once (an emergency bypasses the speed rate limit):
    first on the raw front range (`range_min_gap`, `range_ttc`): an obstacle is a forward range shorter
    than the nearest wall the track map predicts at the car's pose (`vehicle.brain`), closing at the
@@ -34,8 +36,8 @@ from marlcc.shared.model import VehicleParams
 from marlcc.vehicle.config import SafetySection
 
 OK = "ok"
-STOP_REASONS = ("starting", "actuator_fault", "estimator_invalid", "estimator_inconsistent", "pose_suspect",
-                "imu_stale", "imu_fault", "ranges_stale", "ranges_fault", "front_fault")
+STOP_REASONS = ("starting", "actuator_fault", "estimator_invalid", "inconsistent_latched", "estimator_inconsistent",
+                "pose_suspect", "imu_stale", "imu_fault", "ranges_stale", "ranges_fault", "front_fault")
 CREEP_MPS = 0.05
 """A stopping speed below this is 0 (no creeping up to the car ahead)."""
 BRAKES = ("range_min_gap", "range_ttc", "min_gap", "ttc_brake")
@@ -76,6 +78,8 @@ class GuardInputs:
     """The last motor write went out in time."""
     estimator_consistent: bool = True
     """The IMU agrees with the belief (not rejected tick after tick)."""
+    inconsistent_latched: bool = False
+    """The estimator was inconsistent too often (`SafetySection.inconsistent_latch_events`): stopped for good."""
     pose_verified: bool = True
     """The belief's along-track position is not suspect: no inconsistency since the ranges last placed the car
     (re-localised, or verified in place)."""
@@ -108,6 +112,7 @@ class SafetyGuard:
             (g.starting, "starting"),
             (not g.actuator_ok, "actuator_fault"),
             (not g.estimator_valid, "estimator_invalid"),
+            (g.inconsistent_latched, "inconsistent_latched"),
             (not g.estimator_consistent, "estimator_inconsistent"),
             (not g.pose_verified, "pose_suspect"),
             (g.imu_age_s > lim.imu_stale_s, "imu_stale"),

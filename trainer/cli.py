@@ -171,7 +171,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "SUMO's IDM and CACC on the same network and cars, --episodes seeds from --seed "
                          "(trainer/sumo_judge.py; needs the judge extra: eclipse-sumo, libsumo)")
     ev.add_argument("--sumo-controllers", nargs="+", default=None, metavar="NAME",
-                    help="SUMO judge: which of policy, cacc, sumo-idm, sumo-cacc (default: all that apply)")
+                    help="SUMO judge: which of policy, barrier (the --onnx model's safety layer at full demand), cacc, "
+                         "sumo-idm, sumo-cacc (default: all that apply)")
     ev.add_argument("--sumo-seconds", type=float, default=60.0, help="SUMO judge: seconds per run (default 60)")
     ev.add_argument("--plot", type=pathlib.Path, default=None,
                     help="SUMO judge: PNG of the mean speed and the speed spread over time (first seed)")

@@ -17,6 +17,7 @@ cars are included in the fleet metrics, as on the HIL track.
 from __future__ import annotations
 
 import argparse
+import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -120,6 +121,29 @@ def onnx_policy(path: str, action_scale: torch.Tensor | None = None) -> Policy:
         flat = obs.reshape(-1, obs.shape[-1]).numpy().astype(np.float32)
         out = session.run([policy_meta.OUTPUT_NAME], {policy_meta.INPUT_NAME: flat})[0]
         return torch.from_numpy(out).reshape(*obs.shape[:-1], -1) * scale_t
+    return act
+
+
+def onnx_barrier_policy(path: str) -> Policy:
+    """The barrier baseline of an exported model: full along-track demand through the safety layer the model was
+    trained behind (its training metadata's `safety_layer`), the lateral channel 0, in physical units. Where no
+    env is at hand to build the layer from (the SUMO judge), this is `ppo.barrier_policy` for that model."""
+    from marlcc.trainer.algos.ppo import SafetyLayer
+    from marlcc.trainer.export import load_policy
+
+    session, scale = load_policy(path)
+    training = json.loads(session.get_modelmeta().custom_metadata_map.get("marlcc.training", "{}"))
+    config = training.get("safety_layer")
+    if not isinstance(config, dict):
+        raise ValueError(f"{path} was trained without a safety layer: it has no barrier baseline")
+    layer = SafetyLayer(**config)
+    scale_t = torch.tensor(scale)
+
+    def act(obs: torch.Tensor) -> torch.Tensor:
+        push = torch.zeros(*obs.shape[:-1], len(scale), dtype=obs.dtype)
+        push[..., 0] = 1.0
+        with torch.no_grad():
+            return layer(obs, push) * scale_t
     return act
 
 

@@ -11,6 +11,9 @@ network: four arcs of a circle of that circumference, one lane. The cars start w
   - `policy`: the ONNX model, its observation built from SUMO's state through `shared.scene.build` (the
     layout the car and the trainer use), its along-track action applied as the next speed (SUMO's own
     checks off: speed mode 0, so SUMO does not brake for it);
+  - `barrier`: the model's barrier baseline (`evaluate.onnx_barrier_policy`: full along-track demand through
+    the safety layer the `--onnx` model was trained behind), the same way: what the policy would drive if it
+    always pushed;
   - `cacc`: this project's CACC (`shared.controllers`) on the same observation, the same way;
   - `sumo-idm`: SUMO's IDM, like the humans (an all-human ring, the leader aside);
   - `sumo-cacc`: SUMO's own CACC model (`carFollowModel="CACC"`, its defaults; headway 0.6 s as ours).
@@ -38,7 +41,9 @@ import numpy as np
 from marlcc.shared import controllers, estimation, scene, sensors
 from marlcc.shared.sensors import ULTRASONIC_MAX_M
 
-CONTROLLERS = ("policy", "cacc", "sumo-idm", "sumo-cacc")
+CONTROLLERS = ("policy", "barrier", "cacc", "sumo-idm", "sumo-cacc")
+NEEDS_MODEL = ("policy", "barrier")
+"""The controllers that need --onnx (the model, or the safety layer it was trained behind)."""
 EDGES = 4
 BELIEF_STD = (0.05, 0.02, 0.02, 0.05, 0.02)
 """The belief standard deviation the policy is shown (the simulator's initial belief spread)."""
@@ -110,8 +115,8 @@ def routes_xml(fleet: Fleet, circumference_m: float, controller: str, length_m: 
     """vTypes, one looping route per start edge, and the cars (inserted at t=0 where the spawn put them)."""
     quarter = circumference_m / EDGES
     human = " ".join(f'{k}="{v}"' for k, v in HUMAN_VTYPE.items())
-    connected = {"policy": 'carFollowModel="IDM" accel="9" decel="9" emergencyDecel="9" minGap="0.5"',
-                 "cacc": 'carFollowModel="IDM" accel="9" decel="9" emergencyDecel="9" minGap="0.5"',
+    ours = 'carFollowModel="IDM" accel="9" decel="9" emergencyDecel="9" minGap="0.5"'
+    connected = {"policy": ours, "barrier": ours, "cacc": ours,
                  "sumo-idm": f'carFollowModel="IDM" {human}',
                  "sumo-cacc": 'carFollowModel="CACC" accel="3.5" decel="4.5" minGap="2" tau="0.6" maxSpeed="30"'}
     types = (f'<vType id="human" length="{length_m}" {human}/>'
@@ -222,12 +227,15 @@ def run(controller: str, policy_path: str | None = None, duration_s: float = 60.
     params, ctrl = sc.vehicle, sc.control_params()
     fleet = fleet_from_scenario(sc, seed)
     policy = None
-    if controller == "policy":
+    if controller in NEEDS_MODEL:
         if policy_path is None:
-            raise SumoError("the policy controller needs --onnx MODEL")
-        from marlcc.trainer.evaluate import onnx_policy
+            raise SumoError(f"the {controller} controller needs --onnx MODEL")
+        from marlcc.trainer.evaluate import onnx_barrier_policy, onnx_policy
 
-        policy = onnx_policy(str(policy_path))
+        try:
+            policy = (onnx_policy if controller == "policy" else onnx_barrier_policy)(str(policy_path))
+        except ValueError as err:
+            raise SumoError(str(err)) from None
     if workdir is not None:
         Path(workdir).mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() if workdir is None else nullcontext(str(workdir)) as tmp:
@@ -261,7 +269,7 @@ def _drive(traci, controller, policy, sc, fleet: Fleet, params, ctrl, mounts, du
     missing = sorted(set(ids) - set(traci.vehicle.getIDList()))
     if missing:
         raise SumoError(f"SUMO did not insert {missing}")
-    ours = controller in ("policy", "cacc")
+    ours = controller in ("policy", "barrier", "cacc")
     egos = np.nonzero(fleet.connected)[0]
     leader = [ids[i] for i in np.nonzero(fleet.scripted)[0]]
     if ours:
@@ -291,7 +299,7 @@ def _drive(traci, controller, policy, sc, fleet: Fleet, params, ctrl, mounts, du
                 sensing = Sensing(front, closing, ranges[:, [0, 3, 4]], wall_front)
             obs = observations(z, egos, sensing, nu_prev, dt, atlas, sc.target_speed_mps, params.length_m,
                                params.ref_offset_m, ctrl.zone_m)
-            if controller == "policy":
+            if policy is not None:
                 nu = policy(torch.as_tensor(obs, dtype=torch.float32)).numpy().astype(np.float64)
             else:
                 speed, gap, close, present = controllers.leader_terms(obs, ctrl)
@@ -361,13 +369,14 @@ def judge_cli(ns) -> dict[str, Any]:
         scenario = session.get_modelmeta().custom_metadata_map.get(policy_meta.SCENARIO, "testbed")
         if scenario != "ring":
             raise SumoError(f"{ns.onnx} was trained on {scenario}; the SUMO judge has the ring network only")
-    chosen = tuple(ns.sumo_controllers or ((("policy",) if ns.onnx is not None else ())
-                                           + ("cacc", "sumo-idm", "sumo-cacc")))
+    chosen = tuple(ns.sumo_controllers or (NEEDS_MODEL if ns.onnx is not None else ())
+                   + ("cacc", "sumo-idm", "sumo-cacc"))
     unknown = [c for c in chosen if c not in CONTROLLERS]
     if unknown:
         raise SumoError(f"unknown SUMO controllers {unknown}; known: {', '.join(CONTROLLERS)}")
-    if "policy" in chosen and ns.onnx is None:
-        raise SumoError("the policy controller needs --onnx MODEL")
+    needing = [c for c in chosen if c in NEEDS_MODEL]
+    if needing and ns.onnx is None:
+        raise SumoError(f"the {'/'.join(needing)} controller needs --onnx MODEL")
     seeds = list(range(ns.seed, ns.seed + ns.episodes))
 
     def progress(r: RunResult) -> None:

@@ -205,17 +205,15 @@ class SafetyMonitor:
         self.suspect_from_m = None
         self.through_wall.clear()
 
-    def note_inconsistent(self, latch_events: int, window_s: float) -> bool:
-        """An estimator_inconsistent stop begins now; True when it is the one that latches the stop (the
-        latch_events-th within window_s; latch_events 0: never)."""
+    def note_inconsistent(self, latch_events: int, window_s: float) -> None:
+        """An estimator_inconsistent stop begins now; the latch_events-th within window_s latches the stop
+        (`latched_s`; latch_events 0: never)."""
         self.inconsistent_events += 1
         self.inconsistent_starts.append(self.time_s)
         while self.inconsistent_starts and self.inconsistent_starts[0] < self.time_s - window_s:
             self.inconsistent_starts.popleft()
         if self.latched_s is None and 0 < latch_events <= len(self.inconsistent_starts):
             self.latched_s = self.time_s
-            return True
-        return False
 
     def front_implausible(self) -> bool:
         n = len(self.through_wall)

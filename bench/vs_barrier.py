@@ -6,8 +6,8 @@ through the safety layer it was trained behind.
 
 The exported model carries its safety layer (the headway barrier, the speed cap, the crossing clearance), so
 its output is what the car applies. At every step of `--episodes` held-out episodes driven by the model, the
-same observation also goes through the barrier baseline (`ppo.barrier_policy`: +1 through the same layer, its
-headway from the model's training metadata). Per N (0: the scenario's own; on the ring N cars keep the 22-car
+same observation also goes through the barrier baseline (`evaluate.onnx_barrier_policy`: +1 through the same
+layer, built from the model's training metadata). Per N (0: the scenario's own; on the ring N cars keep the 22-car
 ring's density, as `marlcc-train experiment scalability` does): the model's return, the barrier's return on
 the same episodes (its own run), and over the connected cars' steps (`learning_mask`; humans and the scripted
 leader left out) the share at which the model's along-track action equals the barrier's (within 1e-3 of the
@@ -37,20 +37,16 @@ def model_args(onnx: str, agents: int, seed: int, episodes: int) -> ppo.Args:
     from marlcc.trainer.export import load_policy
 
     session, _ = load_policy(onnx)
-    meta = session.get_modelmeta().custom_metadata_map
-    training = json.loads(meta.get("marlcc.training", "{}"))
-    scenario = meta.get(policy_meta.SCENARIO, "ring")
-    headway = (training.get("safety_layer") or {}).get("headway_s")
+    scenario = session.get_modelmeta().custom_metadata_map.get(policy_meta.SCENARIO, "ring")
     env_kwargs = {"circumference_m": RING_M_PER_CAR * agents} if scenario == "ring" and agents else {}
     return ppo.Args(scenario=scenario, num_envs=episodes, num_steps=1, total_env_steps=episodes,
-                    num_agents=agents or None, seed=seed, env_kwargs=env_kwargs,
-                    **({"safety_headway_s": headway} if headway is not None else {}))
+                    num_agents=agents or None, seed=seed, env_kwargs=env_kwargs)
 
 
 def compare(onnx: str, agents: int, episodes: int, seed: int) -> dict:
     args = model_args(onnx, agents, seed, episodes)
     env = ppo.make_env(args)
-    learned, barrier = evaluate.onnx_policy(onnx, env.action_scale), ppo.barrier_policy(args, env)
+    learned, barrier = evaluate.onnx_policy(onnx, env.action_scale), evaluate.onnx_barrier_policy(onnx)
     diffs: list[torch.Tensor] = []
 
     def act(obs: torch.Tensor) -> torch.Tensor:
@@ -60,11 +56,10 @@ def compare(onnx: str, agents: int, episodes: int, seed: int) -> dict:
         return a
 
     model_eps = evaluate.run_episodes(env, act, episodes, seed)
-    benv = ppo.make_env(args)
-    barrier_eps = evaluate.run_episodes(benv, ppo.barrier_policy(args, benv), episodes, seed)
+    barrier_eps = evaluate.run_episodes(ppo.make_env(args), barrier, episodes, seed)
     d = torch.cat(diffs)
     mean = lambda eps: sum(e["return"] for e in eps) / len(eps)  # noqa: E731
-    return {"agents": agents or env.num_agents, "episodes": episodes, "seed": seed, "headway_s": args.safety_headway_s,
+    return {"agents": agents or env.num_agents, "episodes": episodes, "seed": seed,
             "model_return": round(mean(model_eps), 1), "barrier_return": round(mean(barrier_eps), 1),
             "connected_steps": int(d.numel()), "equal": round(float((d.abs() < EQUAL_TOL).float().mean()), 3),
             "below": round(float((d < -EQUAL_TOL).float().mean()), 3),

@@ -128,11 +128,12 @@ def onnx_barrier_policy(path: str) -> Policy:
     """The barrier baseline of an exported model: full along-track demand through the safety layer the model was
     trained behind (its training metadata's `safety_layer`), the lateral channel 0, in physical units. Where no
     env is at hand to build the layer from (the SUMO judge), this is `ppo.barrier_policy` for that model."""
+    from marlcc.shared import policy_meta
     from marlcc.trainer.algos.ppo import SafetyLayer
     from marlcc.trainer.export import load_policy
 
     session, scale = load_policy(path)
-    training = json.loads(session.get_modelmeta().custom_metadata_map.get("marlcc.training", "{}"))
+    training = json.loads(session.get_modelmeta().custom_metadata_map.get(policy_meta.TRAINING, "{}"))
     config = training.get("safety_layer")
     if not isinstance(config, dict):
         raise ValueError(f"{path} was trained without a safety layer: it has no barrier baseline")

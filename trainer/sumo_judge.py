@@ -269,7 +269,7 @@ def _drive(traci, controller, policy, sc, fleet: Fleet, params, ctrl, mounts, du
     missing = sorted(set(ids) - set(traci.vehicle.getIDList()))
     if missing:
         raise SumoError(f"SUMO did not insert {missing}")
-    ours = controller in ("policy", "barrier", "cacc")
+    ours = controller in (*NEEDS_MODEL, "cacc")
     egos = np.nonzero(fleet.connected)[0]
     leader = [ids[i] for i in np.nonzero(fleet.scripted)[0]]
     if ours:

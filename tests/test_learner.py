@@ -458,6 +458,48 @@ def test_the_best_validation_of_a_resumed_run_counts_only_collision_free_evaluat
     assert cli.best_validation(path, 16) == -math.inf
 
 
+def test_selection_ranks_clean_kept_validations_and_keeps_the_best_clean_revalidation(tmp_path):
+    from marlcc.trainer import cli
+
+    path = tmp_path / "progress.csv"
+    path.write_text("iteration,eval_return,eval_collision_free\n3,150.0,4\n6,175.0,3\n9,170.0,4\n12,165.0,4\n"
+                    "15,168.0,4\n")
+    validations = cli.clean_validations(path)
+    assert validations == {3: 150.0, 9: 170.0, 12: 165.0, 15: 168.0}  # 6 had a collision on 1 of its 4
+    assert cli.selection_candidates(validations, {3, 6, 9, 15}, 2) == [9, 15]  # 12 was not kept
+    results = [{"iteration": 9, "return": 160.0, "episodes": 16, "collision_free": 16},
+               {"iteration": 15, "return": 166.0, "episodes": 16, "collision_free": 16},
+               {"iteration": 3, "return": 190.0, "episodes": 16, "collision_free": 15}]
+    assert cli.selected(results)["iteration"] == 15  # the best re-validation with no collision, not the logged best
+    assert cli.selected(results[2:]) is None
+
+
+def test_cli_select_copies_the_best_revalidated_kept_checkpoint(tmp_path, capsys):
+    import json
+
+    import torch
+
+    from marlcc.trainer import cli
+
+    run = tmp_path / "run"
+    assert cli.main(["train", "--scenario", "testbed", "--num-envs", "4", "--num-steps", "16", "--seed", "5",
+                     "--env", "horizon_s=1.0", "--run-dir", str(run), "--quiet", "--update-epochs", "1",
+                     "--budget", "192", "--eval-every", "1", "--eval-episodes", "2", "--checkpoint-every", "1",
+                     "--keep-checkpoints", "--no-tensorboard"]) == 0
+    code = cli.main(["select", "--run-dir", str(run), "--top", "2", "--episodes", "2", "--seed", "77"])
+    report = json.loads((run / "selection.json").read_text())
+    assert len(report["candidates"]) == min(2, len(cli.clean_validations(run / "progress.csv")))
+    best = cli.selected(report["candidates"])
+    assert code == (0 if best else 1)
+    if best:
+        chosen = torch.load(run / "checkpoint_selected.pt", weights_only=False)
+        assert chosen["iteration"] == best["iteration"] and "selected iteration" in capsys.readouterr().out
+    for kept in run.glob("checkpoint_it*.pt"):
+        kept.unlink()
+    with pytest.raises(SystemExit, match="no kept checkpoint"):
+        cli.main(["select", "--run-dir", str(run)])
+
+
 def test_cli_train_resume_export_evaluate(tmp_path, capsys):
     """The whole `marlcc-train` path on the real simulator, tiny: train, resume, export, evaluate the ONNX."""
     import csv

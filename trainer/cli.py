@@ -5,6 +5,7 @@
     marlcc-train evaluate --controller cacc --scenario testbed
     marlcc-train evaluate --sumo --onnx models/ring.onnx --episodes 5 --plot sumo_ring.png
     marlcc-train plot runs/*/progress.csv --out curves.png
+    marlcc-train select --run-dir runs/testbed_marlcc_s1 --top 5 --episodes 16 --seed 500
     marlcc-train export --checkpoint runs/testbed_marlcc_s1/checkpoint.pt --out models/testbed.onnx
     marlcc-train experiment convergence --budget 300000 --seeds 1 2 3   (--list: all experiments)
     marlcc-train baseline --library benchmarl --algorithm mappo --scenario testbed --budget 200000
@@ -35,6 +36,7 @@ COMMANDS = {
     "evaluate": "evaluate a checkpoint, an ONNX policy or a classical controller: return, collisions, spacing, ...",
     "plot": "training curves over seeds with confidence bands (PNG)",
     "export": "write the deterministic belief-conditioned actor to ONNX with layout metadata",
+    "select": "re-validate a run's best kept checkpoints on more episodes of the validation seed; keep the best",
     "baseline": "train an outside library's algorithm (BenchMARL) on a scenario and export its policy",
     "experiment": "run one of the paper's experiments over seeds: CSV, Markdown table with 95 % CIs, PNGs",
     "plot-track": "draw a track (a built-in map or a track file): walls, centre line, crossings, starting grid",
@@ -192,6 +194,20 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--out", type=pathlib.Path, required=True)
     ex.add_argument("--check", type=int, default=10_000, help="observations compared onnxruntime vs torch (0: skip)")
 
+    se = sub.add_parser("select", help=COMMANDS["select"],
+                        description="A run's periodic validation (--eval-episodes, often 4) is noisy: its best "
+                                    "iteration is partly luck. This re-runs the top kept checkpoints "
+                                    "(train --keep-checkpoints) on more episodes of the validation seed and copies "
+                                    "the best collision-free one to checkpoint_selected.pt. Use a seed kept apart "
+                                    "from the one you report on.")
+    se.add_argument("--run-dir", type=pathlib.Path, required=True, help="a train run folder")
+    se.add_argument("--top", type=int, default=5, help="candidates: the kept checkpoints of the best logged "
+                                                       "collision-free validations (default 5)")
+    se.add_argument("--episodes", type=int, default=16, help="episodes per candidate (default 16)")
+    se.add_argument("--seed", type=int, default=500, help="validation seed (default 500, train's --eval-seed)")
+    se.add_argument("--json", type=pathlib.Path, default=None, help="also write the table here (default: "
+                                                                    "<run-dir>/selection.json)")
+
     from marlcc.trainer.ecosystem import baseline
 
     baseline.add_options(sub.add_parser("baseline", help=COMMANDS["baseline"]))
@@ -241,14 +257,34 @@ def _csv_row(stats: dict[str, float], wall_s: float) -> dict[str, Any]:
     return row
 
 
+def clean_validations(csv_path: pathlib.Path, episodes: int | None = None) -> dict[int, float]:
+    """Iteration -> eval_return of a run's CSV, for the evaluations with every one of `episodes` episodes
+    collision-free (None: as many as the cleanest evaluation of the run had)."""
+    with csv_path.open(newline="") as fh:
+        rows = [r for r in csv.DictReader(fh) if r.get("eval_return") and r.get("eval_collision_free")]
+    if episodes is None:
+        episodes = max((float(r["eval_collision_free"]) for r in rows), default=0)
+    return {int(r["iteration"]): float(r["eval_return"]) for r in rows
+            if float(r["eval_collision_free"]) == episodes and episodes > 0}
+
+
 def best_validation(csv_path: pathlib.Path, episodes: int) -> float:
     """The best eval_return of a run's CSV among evaluations with every one of `episodes` episodes
     collision-free (-inf if none): what checkpoint_best.pt holds, when a run is resumed."""
-    with csv_path.open(newline="") as fh:
-        scores = [float(r["eval_return"]) for r in csv.DictReader(fh)
-                  if r.get("eval_return") and r.get("eval_collision_free")
-                  and float(r["eval_collision_free"]) == episodes]
-    return max(scores, default=-math.inf)
+    return max(clean_validations(csv_path, episodes).values(), default=-math.inf)
+
+
+def selection_candidates(validations: dict[int, float], kept: set[int], top: int) -> list[int]:
+    """The iterations of the `top` best logged validations that have a kept checkpoint, best first (ties:
+    the earlier iteration)."""
+    ranked = sorted((it for it in validations if it in kept), key=lambda it: (-validations[it], it))
+    return ranked[:top]
+
+
+def selected(results: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """The candidate with the highest re-validated return among those with no collision (None if none)."""
+    clean = [r for r in results if r["collision_free"] == r["episodes"]]
+    return max(clean, key=lambda r: (r["return"], -r["iteration"]), default=None)
 
 
 def _raise_interrupt(signum: int, frame: object) -> None:
@@ -475,6 +511,56 @@ def cmd_export(ns: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_select(ns: argparse.Namespace) -> int:
+    import shutil
+
+    from marlcc.trainer import evaluate
+
+    csv_path = ns.run_dir / "progress.csv"
+    if ns.top < 1 or ns.episodes < 1:
+        raise SystemExit("marlcc-train select: --top and --episodes must be at least 1")
+    if not csv_path.exists():
+        raise SystemExit(f"marlcc-train select: {csv_path} not found (a train --run-dir)")
+    kept = {int(p.stem.removeprefix("checkpoint_it")) for p in ns.run_dir.glob("checkpoint_it*.pt")
+            if p.stem.removeprefix("checkpoint_it").isdigit()}
+    validations = clean_validations(csv_path)
+    candidates = selection_candidates(validations, kept, ns.top)
+    if not candidates:
+        raise SystemExit(f"marlcc-train select: no kept checkpoint of a collision-free validation in {ns.run_dir} "
+                         f"({len(validations)} clean validations, {len(kept)} kept checkpoints: train with "
+                         "--eval-every and --keep-checkpoints, the same period for both)")
+    print(f"{ns.run_dir}: re-validating {len(candidates)} checkpoints on {ns.episodes} episodes of seed {ns.seed}")
+    env_kwargs = json.loads((ns.run_dir / "args.json").read_text()).get("env_kwargs") or {}
+    env_options = [x for k, v in env_kwargs.items() for x in ("--env", f"{k}={json.dumps(v)}")]
+    results = []
+    for it in candidates:
+        path = ns.run_dir / f"checkpoint_it{it}.pt"
+        ev_ns = build_parser().parse_args(["evaluate", "--checkpoint", str(path), "--episodes", str(ns.episodes),
+                                           "--num-envs", str(ns.episodes), "--seed", str(ns.seed), *env_options])
+        ev_ns.env_kwargs, ev_ns.comm = _parse_env_kwargs(ev_ns.env_kwargs), {}
+        agg = evaluate.evaluate_cli(ev_ns)["aggregate"]
+        results.append({"iteration": it, "checkpoint": str(path), "logged_return": validations[it],
+                        "return": agg["return"]["mean"], "return_min": agg["return"]["min"],
+                        "episodes": agg["episodes"], "collision_free": agg["collision_free_episodes"]})
+        r = results[-1]
+        print(f"  iteration {it:>4}: logged {r['logged_return']:8.2f}  re-validated {r['return']:8.2f} "
+              f"(min {r['return_min']:.2f}), {r['collision_free']}/{r['episodes']} collision-free", flush=True)
+    best = selected(results)
+    report = {"run_dir": str(ns.run_dir), "seed": ns.seed, "episodes": ns.episodes, "candidates": results,
+              "selected": best}
+    out = ns.json or ns.run_dir / "selection.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2))
+    if best is None:
+        print(f"no candidate was collision-free on all {ns.episodes} episodes; nothing selected ({out})",
+              file=sys.stderr)
+        return 1
+    shutil.copyfile(best["checkpoint"], ns.run_dir / "checkpoint_selected.pt")
+    print(f"selected iteration {best['iteration']} ({best['return']:.2f}): {ns.run_dir / 'checkpoint_selected.pt'}"
+          f"; table in {out}")
+    return 0
+
+
 def cmd_baseline(ns: argparse.Namespace) -> int:
     from marlcc.trainer.ecosystem import baseline
 
@@ -504,7 +590,8 @@ def cmd_plot_track(ns: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     ns = build_parser().parse_args(argv)
     handlers = {"train": cmd_train, "evaluate": cmd_evaluate, "plot": cmd_plot, "export": cmd_export,
-                "baseline": cmd_baseline, "plot-track": cmd_plot_track, "experiment": cmd_experiment}
+                "select": cmd_select, "baseline": cmd_baseline, "plot-track": cmd_plot_track,
+                "experiment": cmd_experiment}
     return handlers[ns.command](ns)
 
 

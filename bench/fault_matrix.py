@@ -51,6 +51,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--out", type=Path, default=Path("out/fault_matrix"))
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--no-relay", action="store_true", help="cars without the e-stop relay (marlcc-hil --no-relay)")
     args = ap.parse_args()
     cells = [c for c in all_cells() if any(p == "all" or fnmatch.fnmatch(c, p) for p in args.cells)]
     rows = []
@@ -61,7 +62,7 @@ def main() -> None:
         spec = fault_spec(cell, args.car, args.start, args.end)
         link = cell in LINK_CELLS
         row = fleet_runs.run(args.out / cell.replace(":", "-"), args.controller, args.seed, args.duration, (spec,),
-                             fault_car=args.car, fault_start_s=0.0 if link else args.start)
+                             fault_car=args.car, fault_start_s=0.0 if link else args.start, relay=not args.no_relay)
         row["cell"] = cell
         rows.append(row)
         fleet_runs.write_json(rows, args.json, car=args.car, start_s=args.start, end_s=args.end,

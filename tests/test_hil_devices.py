@@ -19,6 +19,7 @@ from marlcc.vehicle.hil_sim.devices import (
     MotorEmulator,
     Periodic,
     PtyPort,
+    RelayEmulator,
     UltrasonicEmulator,
     check_bandwidth,
 )
@@ -218,6 +219,67 @@ def test_slow_motor_applies_one_command_update_in_k_and_delayed_replays_late(wor
         os.write(fd, CAL.throttle.command(2.0))
         assert play(10.6) == 1.5
         assert play(10.7) == 2.0
+    finally:
+        os.close(fd)
+        emu.port.close()
+
+
+def test_the_relay_module_powers_the_esc_only_when_told_and_a_cut_car_coasts_with_its_wheels_held(world):
+    from marlcc.vehicle.drivers import relay
+
+    emu = RelayEmulator(world, 0)
+    motor = MotorEmulator(world, 0, CAL, no_faults("motor", 2))
+    fd, cmd = open_slave(emu.port.path), open_slave(motor.port.path)
+    try:
+        assert not world.powered[0] and world.powered[1]  # the module starts open; car 1 has no relay here
+        os.write(cmd, CAL.throttle.command(1.0) + CAL.steering.command(0.1))
+        motor.poll(0.0)
+        assert world.command[0, 0] == 0.0  # an unpowered ESC ignores the Maestro
+        os.write(fd, b"\x00\xa0\x01\x01\x00" + relay.encode(True))  # noise, a bad checksum, then "on"
+        emu.poll(0.0)
+        assert world.powered[0] and emu.switches == 1 and emu.parser.stats.checksum_errors == 1
+        os.write(cmd, CAL.throttle.command(0.4) + CAL.steering.command(0.0))
+        motor.poll(0.0)
+        for _ in range(200):
+            world.step(0.005)
+        assert world.x[0, 3] == pytest.approx(0.4, abs=0.02) and not world.collisions
+        kappa = world.applied[0, 1]
+        os.write(fd, relay.encode(False))
+        emu.poll(2.0)
+        os.write(cmd, CAL.throttle.command(1.0) + CAL.steering.command(-0.3))  # the stuck Maestro keeps driving
+        motor.poll(2.0)
+        v = [world.x[0, 3]]
+        for _ in range(40):  # 0.2 s
+            world.step(0.005)
+            v.append(world.x[0, 3])
+        decel = (v[0] - v[-1]) / (0.005 * (len(v) - 1))
+        assert decel == pytest.approx(world.config.coast_decel_mps2, rel=0.15)
+        assert world.applied[0, 1] == pytest.approx(kappa) and emu.cut_s == 2.0
+        for _ in range(200):
+            world.step(0.005)
+        assert world.x[0, 3] == 0.0 and not world.collisions
+        assert world.imu(0).accel_mps2[0] == pytest.approx(0.0, abs=0.1)  # standing: no deceleration on the IMU
+    finally:
+        os.close(fd)
+        os.close(cmd)
+        emu.port.close()
+        motor.port.close()
+
+
+def test_the_maestro_answers_get_position_with_what_it_outputs_and_a_stuck_one_with_what_it_holds(world):
+    emu = MotorEmulator(world, 0, CAL, no_faults("motor", 2, "0.motor=stuck@1", "0.motor=off@3"))
+    fd = open_slave(emu.port.path)
+    ask = maestro.encode_get_position(CAL.steering.channel) + maestro.encode_get_position(CAL.throttle.channel)
+    try:
+        answers = []
+        for t, speed in ((0.5, 1.0), (1.5, 2.0), (3.5, 0.5)):
+            read_all(fd)
+            os.write(fd, CAL.steering.command(0.1) + CAL.throttle.command(speed) + ask)
+            emu.poll(t)
+            answers.append(maestro.decode_positions(read_all(fd)))
+        assert answers[0] == [CAL.steering.target(0.1), CAL.throttle.target(1.0)]
+        assert answers[1] == answers[0]  # stuck: it answers the outputs it holds, not the new target
+        assert answers[2] == [] and emu.position_answers == 4  # off: a dead controller answers nothing
     finally:
         os.close(fd)
         emu.port.close()

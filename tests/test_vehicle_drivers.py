@@ -92,3 +92,44 @@ def test_maestro_port_writes_calibrated_targets_and_survives_a_missing_port(tmp_
     gone = maestro.MaestroPort(str(tmp_path / "none"), steering, throttle, reconnect_s=0.5)
     assert not gone.command(0.0, 0.0, now=0.0) and not gone.command(0.0, 0.0, now=0.1)
     assert gone.write_errors == 2 and not gone.connected
+
+
+def test_relay_frames_round_trip_and_bad_bytes_are_counted():
+    from marlcc.vehicle.drivers import relay
+
+    assert relay.encode(True) == bytes([0xA0, 0x01, 0x01, 0xA2]) and relay.encode(False) == bytes([0xA0, 1, 0, 0xA1])
+    parser = relay.RelayParser()
+    stream = b"\x55" + relay.encode(True) + bytes([0xA0, 1, 1, 0x00]) + relay.encode(False, 2)
+    assert parser.feed(stream[:3]) == []  # a frame split across reads waits for its end
+    assert parser.feed(stream[3:]) == [(1, True), (2, False)]
+    assert parser.stats.frames == 2 and parser.stats.bytes_skipped >= 1 and parser.stats.checksum_errors == 1
+    with pytest.raises(ValueError):
+        relay.encode(True, 9)
+
+
+def test_maestro_position_readback_round_trips_and_a_partial_or_lost_answer_does_not_shift_the_next():
+    from marlcc.vehicle.drivers import maestro
+
+    parser = maestro.MaestroParser()
+    cal = maestro.Calibration(1, 1500.0, 200.0)
+    stream = cal.command(0.8) + maestro.encode_get_position(0) + maestro.encode_get_position(1)
+    assert parser.feed(stream[:5]) == [(1, cal.target(0.8))] and parser.position_requests == []
+    assert parser.feed(stream[5:]) == [] and parser.position_requests == [0, 1]
+    assert maestro.decode_positions(maestro.encode_position(6000) + maestro.encode_position(6640) + b"\x01") == \
+        [6000, 6640]
+
+    class Port(maestro.MaestroPort):
+        def __init__(self, chunks):
+            super().__init__("/dev/null", maestro.Calibration(0, 1500.0, -1000.0), cal)
+            self.chunks = list(chunks)
+
+        def read_available(self):
+            return self.chunks.pop(0)
+
+    a, b = maestro.encode_position(6000) + maestro.encode_position(6400), maestro.encode_position(5000) * 2
+    port = Port([a[:3], a[3:] + b, b"", a[:1], b"", a])
+    assert port.read_positions() is None  # 3 of 4 bytes: waits for the rest
+    assert port.read_positions() == [5000, 5000]  # two whole answers waiting: the newer one
+    assert port.read_positions() is None  # nothing new
+    assert port.read_positions() is None and port.read_positions() is None  # a lost byte is dropped, not kept
+    assert port.read_positions() == [6000, 6400]

@@ -15,7 +15,7 @@ from marlcc.vehicle.drivers.serial_port import SerialWriter
 from marlcc.vehicle.estimator import BeliefEstimator
 from marlcc.vehicle.health import DeviceRate
 from marlcc.vehicle.peers import FusedNeighbour
-from marlcc.vehicle.safety import GuardInputs, SafetyGuard
+from marlcc.vehicle.safety import GuardInputs, PowerCut, SafetyGuard
 
 LIM = SafetySection()
 MOUNTS = ("front", "front_left", "front_right", "left", "right")
@@ -760,3 +760,41 @@ def test_beams_on_time_are_never_judged_delayed():
     peaks = b.monitor.view()["beam_lag_peak_s"]
     assert set(peaks) == {"front_left", "front_right", "left", "right"}, peaks
     assert max(peaks.values()) < LIM.beam_lag_max_s, peaks
+
+
+def test_the_power_is_cut_after_an_unbroken_stop_the_wheels_may_ignore_and_stays_cut():
+    cut = PowerCut(after_s=0.5, closing_mps=0.2)
+    ticks = [(0.05 * i, "estimator_inconsistent" if 4 <= i < 12 else "ok") for i in range(20)]
+    assert not any(cut.update(t, state, 0.0) for t, state in ticks)  # 0.4 s of it, then a break: not cut
+    for i in range(20, 40):
+        if cut.update(0.05 * i, "range_ttc", 0.1):  # braking on the range, which no longer closes: obeyed
+            break
+    assert not cut.cut
+    states = [cut.update(0.05 * i, "range_min_gap", 0.8) for i in range(40, 60)]  # still closing at 0.8 m/s
+    assert states.index(True) == 10 and cut.reason == "range_min_gap"  # 0.5 s after the ignored brake began
+    assert cut.update(5.0, "ok", 0.0) and cut.view()["cut"]  # latched: a person resets an e-stop
+    never = PowerCut(after_s=0.0, closing_mps=0.2)
+    assert not any(never.update(0.05 * i, "actuator_fault", 0.0, outputs_ignored=True) for i in range(100))
+    proof = PowerCut(after_s=0.5, closing_mps=0.2)
+    assert proof.update(1.0, "actuator_fault", 0.0, outputs_ignored=True) and proof.reason == "outputs_ignored"
+
+
+def test_outputs_that_do_not_follow_their_targets_fail_the_readback_after_its_ticks():
+    from marlcc.vehicle.health import OutputReadback
+
+    rb = OutputReadback(tolerance_quarter_us=8, ticks=3)
+    assert rb.check(None)  # nothing asked yet
+    rb.expect((6000, 6400))
+    assert rb.check([6004, 6395])  # within the rounding
+    for _ in range(2):
+        rb.expect((6000, 6500))
+        assert rb.check([6000, 6400])  # held: 100 quarter-us off, but not yet 3 ticks in a row
+    rb.expect((6000, 6500))
+    assert not rb.check(None) and rb.mismatches == 2 and rb.unanswered == 1  # third bad tick: unanswered
+    rb.expect((6000, 6500))
+    assert rb.check([6000, 6500]) and rb.ok  # follows again
+    rb.expect(None)  # the write failed: nothing to compare
+    assert rb.check(None) and rb.unanswered == 1
+    off = OutputReadback(tolerance_quarter_us=8, ticks=0)
+    off.expect((6000, 6400))
+    assert off.expected is None and off.check([0, 0])

@@ -266,8 +266,8 @@ def test_udev_rules_name_every_device_the_example_config_uses():
         links.append(keys["SYMLINK"])
         if "KERNELS" in keys:
             uarts.append(keys["KERNELS"])
-    assert len(set(links)) == len(links) == 7 and all(name.startswith("marlcc-") for name in links)
+    assert len(set(links)) == len(links) == 8 and all(name.startswith("marlcc-") for name in links)
     assert len(set(uarts)) == 5  # one PL011 per range finder
     cfg = load_config(EXAMPLE)
-    ports = [cfg.devices.imu, cfg.devices.motor, *cfg.devices.ultrasonic.values()]
+    ports = [cfg.devices.imu, cfg.devices.motor, cfg.devices.relay, *cfg.devices.ultrasonic.values()]
     assert sorted(ports) == sorted(f"/dev/{name}" for name in links)

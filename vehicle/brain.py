@@ -50,7 +50,7 @@ from marlcc.vehicle.config import CarConfig
 from marlcc.vehicle.estimator import BeliefEstimator
 from marlcc.vehicle.peers import FusedNeighbour, fuse_neighbour
 from marlcc.vehicle.policy import OnnxPolicy
-from marlcc.vehicle.safety import GuardedCommand, GuardInputs, SafetyGuard
+from marlcc.vehicle.safety import GuardedCommand, GuardInputs, PowerCut, SafetyGuard
 
 
 @dataclass
@@ -74,7 +74,9 @@ class Sample:
     front_rate_ok: bool = True
     """front_closing_mps comes from two consecutive readings of one continuous target (no jump between them)."""
     actuator_ok: bool = True
-    """The previous motor write went out, in time."""
+    """The previous motor write went out, in time, and the outputs follow the targets."""
+    outputs_ignored: bool = False
+    """The Maestro's answered outputs have not followed its targets (`health.OutputReadback`): it does not obey."""
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -84,7 +86,8 @@ class Sample:
         ages = {k: (math.inf if d[k] in (None, "inf") else float(d[k])) for k in ("imu_age_s", "ranges_age_s")}
         return cls(d["imu_accel_xy"], d["imu_gyro_z"], dict(d["ranges_new"]), dict(d["ranges_fresh"]),
                    d["front_closing_mps"], **ages, device_health=dict(d.get("device_health", {})),
-                   front_rate_ok=bool(d.get("front_rate_ok", True)), actuator_ok=bool(d.get("actuator_ok", True)))
+                   front_rate_ok=bool(d.get("front_rate_ok", True)), actuator_ok=bool(d.get("actuator_ok", True)),
+                   outputs_ignored=bool(d.get("outputs_ignored", False)))
 
     def healthy(self, device: str) -> bool:
         """The device is healthy (a device the runtime gave no health for counts as healthy: old logs)."""
@@ -257,6 +260,8 @@ class CarBrain:
         self.estimator = BeliefEstimator(self.params, self.track, z0, P0)
         self.policy = policy
         self.guard_state = SafetyGuard(cfg.safety, self.params)
+        self.power_cut = PowerCut(cfg.safety.estop_after_s, cfg.safety.estop_closing_mps)
+        """Whether the e-stop relay cuts the ESC's power (the runtime drives the relay, where the car has one)."""
         self.applied = np.zeros(2)
         """u = [v_cmd, kappa_cmd] applied since the last command (drives the prediction)."""
         self.written = np.zeros(2)
@@ -280,6 +285,8 @@ class CarBrain:
             self.written = self.applied.copy()
         elif mon.time_s - mon.last_actuator_ok_s > lim.actuator_timeout_s:
             self.written = np.array([0.0, self.written[1]])  # the Maestro's timeout: throttle home, steering held
+        if self.power_cut.cut:  # the ESC has no power: nothing drives the wheels, the car rolls to a stop
+            self.written = np.array([0.0, self.written[1]])
         self.applied = self.written
         s_before, v_before = float(est.mean[0]), float(est.mean[3])
         est.predict(dt, self.applied)
@@ -689,6 +696,7 @@ class CarBrain:
 
     def guard(self, decision: Decision, sample: Sample, dt: float) -> GuardedCommand:
         cmd = self.guard_state.apply(float(decision.command[0]), decision.steering_rad, self.guard_inputs(sample), dt)
+        self.power_cut.update(self.monitor.time_s, cmd.state, self.monitor.range_closing_mps, sample.outputs_ignored)
         self.applied = np.array([cmd.speed_mps, float(curvature_from_steering(np.float64(cmd.steering_rad),
                                                                               self.params.wheelbase_m))])
         self.prev_virtual = np.asarray(decision.virtual, float) if cmd.state == "ok" else np.zeros(2)

@@ -61,6 +61,11 @@ class DevicesSection:
     motor: str = ""
     """Serial port of the Pololu Maestro (compact protocol), e.g. /dev/ttyACM0. Required."""
     motor_baud: int = 115200
+    relay: str = ""
+    """Serial port of the e-stop relay on the ESC's power (`vehicle.drivers.relay`), e.g. /dev/ttyUSB5; empty:
+    the car has none, and a motor controller that holds its outputs cannot be stopped (the guard still decides,
+    and the status says so)."""
+    relay_baud: int = 9600
     ultrasonic: dict[str, str] = field(default_factory=dict)
     """Mount name (shared.sensors.MOUNT_NAMES) -> serial port of that range finder. Missing mounts are not used."""
     ultrasonic_baud: int = 9600
@@ -248,6 +253,12 @@ class SafetySection:
     """Floor of the heading std used to spread the predicted wall range."""
     actuator_late_s: float = 0.05
     """A motor write that takes longer than this is late (an actuator fault for that tick)."""
+    actuator_readback_ticks: int = 3
+    """After every command the runtime asks the Maestro for its outputs (Get Position); this many ticks in a row
+    whose answer is missing or differs from the targets set: the outputs do not follow (actuator_fault). 0: do
+    not ask (a Maestro wired without its TX line)."""
+    actuator_readback_tolerance_us: float = 2.0
+    """How far (microseconds) an answered output may be from its target."""
     actuator_timeout_s: float = 0.5
     """The Maestro's serial timeout setting: with no successful write for this long its outputs are neutral."""
     actuator_speed_std_mps: float = 0.5
@@ -278,6 +289,13 @@ class SafetySection:
     until one retry ended in the wall). 0: never latch."""
     inconsistent_latch_window_s: float = 30.0
     """The window over which inconsistent_latch_events are counted."""
+    estop_after_s: float = 0.25
+    """The e-stop relay (`devices.relay`) cuts the ESC's power once the car has been this long, without a break,
+    in a stop that says the wheels may not do as told (actuator_fault, estimator_inconsistent,
+    inconsistent_latched) or braking on its raw front range while that range still closes faster than
+    estop_closing_mps; the cut latches until the runtime restarts. 0: never cut."""
+    estop_closing_mps: float = 0.2
+    """A range brake with the range closing faster than this for estop_after_s is a brake the wheels ignore."""
     zero_speed_after_s: float = 1.0
     """Commanded speed 0 for this long and a quiet IMU (or none to ask): the belief takes speed and yaw rate 0."""
     quiet_gyro_radps: float = 0.05
@@ -431,7 +449,7 @@ def validate(cfg: CarConfig) -> CarConfig:
     for name in d.ultrasonic:
         _require(name in sensors.MOUNT_NAMES, f"devices.ultrasonic.{name}",
                  f"unknown mount; known: {', '.join(sensors.MOUNT_NAMES)}")
-    for key in ("imu_baud", "motor_baud", "ultrasonic_baud", "imu_rate_hz", "ultrasonic_rate_hz"):
+    for key in ("imu_baud", "motor_baud", "relay_baud", "ultrasonic_baud", "imu_rate_hz", "ultrasonic_rate_hz"):
         _require(getattr(d, key) > 0, f"devices.{key}", "must be > 0")
     _require(d.reconnect_s > 0, "devices.reconnect_s", "must be > 0")
     for name in ("steering", "throttle"):
@@ -469,7 +487,8 @@ def validate(cfg: CarConfig) -> CarConfig:
     _require(cfg.policy.controller != "policy" or bool(cfg.policy.path), "policy.path",
              "required when policy.controller = 'policy'")
     for f in fields(SafetySection):
-        if f.name in ("imu_frozen_samples", "beam_lag_max_s", "inconsistent_latch_events"):
+        if f.name in ("imu_frozen_samples", "beam_lag_max_s", "inconsistent_latch_events", "estop_after_s",
+                      "actuator_readback_ticks"):
             _require(getattr(cfg.safety, f.name) >= 0, f"safety.{f.name}", "must be >= 0 (0: off)")
         else:
             _require(getattr(cfg.safety, f.name) > 0, f"safety.{f.name}", "must be > 0")

@@ -138,3 +138,55 @@ def peers_gate(expected: set[int], heard: set[int], waited_s: float, wait_s: flo
     if not expected or wait_s <= 0 or expected <= heard or waited_s >= wait_s:
         return "ok"
     return "starting"
+
+
+@dataclass
+class OutputReadback:
+    """Do the motor controller's outputs follow the targets the car sets? (`maestro.MaestroPort.read_positions`)
+
+    Each tick `check` compares the positions the Maestro answered to the previous tick's request with the
+    targets that tick set (`expect`). `ticks` mismatched or unanswered ticks in a row: the outputs do not follow
+    (a controller that holds its outputs, lags them, or no longer answers) -> `actuator_fault`. A Maestro that
+    held its outputs drove a car into a wall at 1 m/s 0.9 s after the onset, before the IMU showed anything.
+    """
+
+    tolerance_quarter_us: int
+    """How far an answered position may be from its target (rounding; a channel speed limit would need more)."""
+    ticks: int
+    """Mismatched or unanswered ticks in a row that fail the check (0: no readback)."""
+    expected: tuple[int, int] | None = None
+    """[steering, throttle] targets (quarter-us) of the latest request, None if none went out."""
+    bad_in_row: int = 0
+    mismatches: int = 0
+    unanswered: int = 0
+    last_answer: list[int] | None = None
+
+    @property
+    def enabled(self) -> bool:
+        return self.ticks > 0
+
+    @property
+    def ok(self) -> bool:
+        return self.bad_in_row < self.ticks or not self.enabled
+
+    def check(self, answer: list[int] | None) -> bool:
+        """One tick: the answer (None: none came) to the request of the previous tick; True while it follows."""
+        if not self.enabled or self.expected is None:
+            return True
+        if answer is None:
+            self.unanswered += 1
+            bad = True
+        else:
+            self.last_answer = answer
+            bad = max(abs(a - e) for a, e in zip(answer, self.expected, strict=True)) > self.tolerance_quarter_us
+            self.mismatches += bad
+        self.bad_in_row = self.bad_in_row + 1 if bad else 0
+        return self.ok
+
+    def expect(self, targets: tuple[int, int] | None) -> None:
+        """The targets just requested (None: the write failed, nothing to compare at the next tick)."""
+        self.expected = targets if self.enabled else None
+
+    def view(self) -> dict:
+        return {"ok": self.ok, "mismatches": self.mismatches, "unanswered": self.unanswered,
+                "last_answer": self.last_answer, "expected": None if self.expected is None else list(self.expected)}

@@ -27,8 +27,8 @@ from marlcc.shared import status as shared_status
 from marlcc.vehicle import log_schema
 from marlcc.vehicle.brain import CarBrain, Decision, Sample
 from marlcc.vehicle.config import CarConfig, ConfigError
-from marlcc.vehicle.drivers import imu, maestro, ultrasonic
-from marlcc.vehicle.health import DeviceRate, FrozenSignal, InputHealth, peers_gate
+from marlcc.vehicle.drivers import imu, maestro, relay, ultrasonic
+from marlcc.vehicle.health import DeviceRate, FrozenSignal, InputHealth, OutputReadback, peers_gate
 from marlcc.vehicle.keys import load_security
 from marlcc.vehicle.peers import LinkEmulator, PeerLink, PeerTable, transport_security
 from marlcc.vehicle.policy import OnnxPolicy
@@ -77,6 +77,8 @@ class Devices:
                        for m, p in d.ultrasonic.items()}
         self.motor = maestro.MaestroPort(d.motor, cfg.calibration.steering.to_maestro(),
                                          cfg.calibration.throttle.to_maestro(), d.motor_baud, d.reconnect_s)
+        self.relay = relay.RelayPort(d.relay, d.relay_baud, d.reconnect_s) if d.relay else None
+        """The e-stop relay on the ESC's power, None if the car has none."""
         self.latest_range: dict[str, tuple[float, float]] = {}
         """Mount -> (arrival time, range m) of its latest valid reading."""
         self.front_closing_mps = 0.0
@@ -98,7 +100,9 @@ class Devices:
         """Identical front ranges in a row while moving (a stuck beam)."""
         self.front_rate_ok = False
         self.actuator_ok = True
-        """The latest motor write went out in time (set by Runtime.actuate)."""
+        """The latest motor write went out in time and the outputs follow the targets (set by Runtime.actuate)."""
+        self.readback = OutputReadback(round(4 * s.actuator_readback_tolerance_us), s.actuator_readback_ticks)
+        """Whether the Maestro's answered outputs follow the targets."""
 
     def start(self) -> None:
         self.imu.start()
@@ -110,13 +114,19 @@ class Devices:
         for port in self.ranges.values():
             port.stop()
         self.motor.close()
+        if self.relay is not None:
+            self.relay.close()
 
     def health(self) -> dict[str, Any]:
         out = {"imu": {**self.imu.health().__dict__, "frozen_ticks": self.imu_frozen_ticks},
                "motor": {"port": self.motor.port, "connected": self.motor.connected, "writes": self.motor.writes,
                          "write_errors": self.motor.write_errors, "late_writes": self.motor.late_writes,
                          "reconnects": self.motor.reconnects, "actuator_ok": self.actuator_ok,
+                         "readback": self.readback.view(),
                          "last_write_ms": round(1e3 * self.motor.last_write_s, 3)}}
+        if self.relay is not None:
+            out["relay"] = {"port": self.relay.port, "connected": self.relay.connected, "powered": self.relay.sent,
+                            "writes": self.relay.writes, "write_errors": self.relay.write_errors}
         out.update({f"ultrasonic.{m}": p.health().__dict__ for m, p in self.ranges.items()})
         for name, r in self.rates.items():
             out[name].update(state=r.state, rate_hz=round(r.rate_hz(r.counters[-1][0]) if r.counters else 0.0, 2))
@@ -125,7 +135,7 @@ class Devices:
     def sample(self, now_s: float, health: InputHealth, ranges_stale_s: float, moving: bool = True) -> Sample:
         """What the devices gave since the previous tick, with every device's health (`moving`: the car is
         commanded to move, so a beam that repeats itself is stuck)."""
-        out = Sample(actuator_ok=self.actuator_ok)
+        out = Sample(actuator_ok=self.actuator_ok, outputs_ignored=not self.readback.ok)
         packets = self.imu.drain()
         for _, p in packets:
             if p.kind in self.imu_frozen:
@@ -214,6 +224,7 @@ class Runtime:
         """Compute time per stage (s) of the previous tick."""
         self._next_status_s = -math.inf
         self._last_state = "ok"
+        self._cut_logged = False
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> Runtime:
@@ -236,6 +247,8 @@ class Runtime:
         self.notifier.stopping()
         now = self.rate.now()
         self.devices.motor.neutral(now)
+        if self.devices.relay is not None:
+            self.devices.relay.power(False, now)  # the car is left with its ESC unpowered
         self.last_command = neutral_command()
         if self.recorder is not None:
             self.recorder.write("/event", self.wall(), {"event": "stop", "ticks": self.rate.index})
@@ -320,9 +333,20 @@ class Runtime:
         return decision
 
     def actuate(self, command: GuardedCommand, now_s: float) -> None:
-        motor = self.devices.motor
-        sent = motor.command(command.steering_rad, command.speed_mps, now_s)
-        self.devices.actuator_ok = sent and motor.last_write_s <= self.cfg.safety.actuator_late_s
+        motor, readback = self.devices.motor, self.devices.readback
+        follows = readback.check(motor.read_positions() if readback.enabled else None)
+        sent = motor.command(command.steering_rad, command.speed_mps, now_s, readback=readback.enabled)
+        readback.expect((motor.steering.target(command.steering_rad), motor.throttle.target(command.speed_mps))
+                        if sent else None)
+        self.devices.actuator_ok = sent and motor.last_write_s <= self.cfg.safety.actuator_late_s and follows
+        if self.devices.relay is not None:
+            self.devices.relay.power(not self.brain.power_cut.cut, now_s)
+        cut = self.brain.power_cut
+        if cut.cut and not self._cut_logged:
+            self._cut_logged = True
+            log.error("e-stop: ESC power cut after %.2f s in %s (%s); the car stays unpowered until the runtime "
+                      "restarts", self.cfg.safety.estop_after_s, cut.reason,
+                      "relay open" if self.devices.relay is not None else "no relay configured: nothing cut")
         if self.first_command_s is None:
             self.first_command_s = now_s
         if command.state != self._last_state:  # logged once per burst, not every tick
@@ -373,7 +397,8 @@ class Runtime:
                       "accepted": self.table.accepted, "restarts": self.table.restarts,
                       "errors": dict(self.table.errors.counts), "signed": self.security.signer is not None},
             "inputs": self.health.view(t.now_s),
-            "safety": self.brain.monitor.view(),
+            "safety": {**self.brain.monitor.view(), "estop": {**self.brain.power_cut.view(),
+                                                              "relay": self.devices.relay is not None}},
             "estimator": est.counters.__dict__,
             "devices": self.devices.health(),
         }

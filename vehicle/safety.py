@@ -25,6 +25,10 @@ In order (the first that applies names the guard state):
 4. always: speed in [0, max_speed], wheel angle within the servo end stop, steering rate limit
    `steer_rate_radps`, speed rise limit `speed_rate_mps2`.
 On exit the runtime sends neutral (`neutral_command`).
+
+Behind the guard, `PowerCut` decides the e-stop relay on the ESC's power (`devices.relay`): the second path
+to the wheels for a motor controller that no longer obeys (a Maestro that holds its outputs drove a car into
+the wall at 1 m/s with the guard commanding a stop).
 """
 
 from __future__ import annotations
@@ -187,6 +191,54 @@ class SafetyGuard:
         self.last_speed_mps, self.last_steering_rad = speed_mps, steering_rad
         self.counts[state] += 1
         return GuardedCommand(speed_mps, steering_rad, state)
+
+
+POWER_CUT_STOPS = ("actuator_fault", "inconsistent_latched", "estimator_inconsistent")
+"""Stops that say the wheels may not do as they are told."""
+POWER_CUT_BRAKES = ("range_min_gap", "range_ttc")
+
+
+@dataclass
+class PowerCut:
+    """Whether the e-stop relay cuts the ESC's power: at once when the motor controller's answered outputs do not
+    follow its targets (`health.OutputReadback`: proof it does not obey); else once the guard has been, for
+    `after_s` without a break, in a stop of POWER_CUT_STOPS, or in a raw-range brake while that range still
+    closes faster than `closing_mps` (a brake the wheels ignore). The cut latches until the runtime restarts: an
+    e-stop is reset by a person who has looked at the car. `after_s` 0: never cut."""
+
+    after_s: float
+    closing_mps: float
+    since_s: float | None = None
+    """When the current unbroken run of such states began (None: not in one)."""
+    cut_s: float | None = None
+    """When the power was cut (None: it was not)."""
+    reason: str | None = None
+    """The guard state that cut it."""
+
+    @property
+    def cut(self) -> bool:
+        return self.cut_s is not None
+
+    def update(self, now_s: float, state: str, range_closing_mps: float, outputs_ignored: bool = False) -> bool:
+        """One guard tick: True while the power is (now) cut."""
+        if self.cut:
+            return True
+        if outputs_ignored and self.after_s > 0.0:
+            self.cut_s, self.reason = now_s, "outputs_ignored"
+            return True
+        ignored = state in POWER_CUT_STOPS or (state in POWER_CUT_BRAKES and range_closing_mps > self.closing_mps)
+        if not ignored or self.after_s <= 0.0:
+            self.since_s = None
+            return False
+        if self.since_s is None:
+            self.since_s = now_s
+        if now_s - self.since_s >= self.after_s:
+            self.cut_s, self.reason = now_s, state
+        return self.cut
+
+    def view(self) -> dict:
+        return {"cut": self.cut, "reason": self.reason,
+                "cut_s": None if self.cut_s is None else round(self.cut_s, 3)}
 
 
 def neutral_command() -> GuardedCommand:

@@ -204,6 +204,18 @@ class SerialWriter:
         finally:
             self.last_write_s = time.perf_counter() - t0
 
+    def read_available(self) -> bytes:
+        """Whatever the device has sent back and is waiting (empty if nothing, or the port is closed); never
+        blocks."""
+        ser = self._serial
+        if ser is None:
+            return b""
+        try:
+            waiting = ser.in_waiting
+            return ser.read(waiting) if waiting else b""
+        except (OSError, serial.SerialException, TypeError, AttributeError):
+            return b""
+
     def _reopen_later(self, now: float) -> None:
         self.reconnects += 1
         self.close()

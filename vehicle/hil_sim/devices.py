@@ -28,7 +28,7 @@ import numpy as np
 
 from marlcc.shared import sensors
 from marlcc.vehicle.drivers import imu as imu_wire
-from marlcc.vehicle.drivers import maestro
+from marlcc.vehicle.drivers import maestro, relay
 from marlcc.vehicle.drivers import ultrasonic as us_wire
 from marlcc.vehicle.hil_sim.faults import Injector
 from marlcc.vehicle.hil_sim.world import World
@@ -227,6 +227,8 @@ class MotorEmulator:
         self.unknown_channel = 0
         self.timeouts = 0
         """Times the serial timeout sent the outputs home."""
+        self.position_answers = 0
+        """Get Position requests answered."""
         self._timed_out = True
         self._fresh = False
 
@@ -238,7 +240,19 @@ class MotorEmulator:
             for channel, target in self.parser.feed(self.injector.corrupt(now, data)):
                 self._apply(now, channel, target)
         self._update_output(now)
+        self._answer(now)
         self.world.set_command(self.car, self.output[0], self.output[1])
+
+    def _answer(self, now: float) -> None:
+        """Get Position: the pulse each requested channel outputs now (a dead controller answers nothing)."""
+        requests, self.parser.position_requests = self.parser.position_requests, []
+        if not requests or "off" in self.injector.active(now):
+            return
+        cal = self.calibration
+        pulses = {cal.steering.channel: cal.steering.pulse_us(self.output[1]),
+                  cal.throttle.channel: cal.throttle.pulse_us(self.output[0])}
+        self.port.write(b"".join(maestro.encode_position(round(4.0 * pulses.get(ch, 0.0))) for ch in requests))
+        self.position_answers += len(requests)
 
     def _apply(self, now: float, channel: int, target_quarter_us: int) -> None:
         cal = self.calibration
@@ -273,3 +287,29 @@ class MotorEmulator:
         out = self.injector.transform(now, self.commanded.copy())
         if out is not None:  # None: a slow or intermittent controller holds its last output
             self.output = np.array([max(0.0, out[0]), out[1]])
+
+
+class RelayEmulator:
+    """The e-stop relay module of one car (`vehicle.drivers.relay`): parses its frames and powers the car's ESC
+    (`World.set_power`). It starts open, as the module does at power-up: the car moves only once its runtime
+    has switched the ESC on."""
+
+    def __init__(self, world: World, car: int) -> None:
+        self.world, self.car = world, car
+        self.port = PtyPort(f"car{car}.relay")
+        self.parser = relay.RelayParser()
+        self.switches = 0
+        """Frames that changed the state."""
+        self.cut_s: float | None = None
+        """World time the power was last cut after having been on (None: never)."""
+        world.set_power(car, False)
+
+    def poll(self, now: float) -> None:
+        data = self.port.read()
+        for number, on in self.parser.feed(data) if data else ():
+            if number != relay.RELAY or on == bool(self.world.powered[self.car]):
+                continue
+            self.switches += 1
+            if not on:
+                self.cut_s = now
+            self.world.set_power(self.car, on)

@@ -48,6 +48,7 @@ from marlcc.vehicle.hil_sim.devices import (
     ImuEmulator,
     MotorCalibration,
     MotorEmulator,
+    RelayEmulator,
     UltrasonicEmulator,
 )
 from marlcc.vehicle.hil_sim.monitor import STATUS_FRESH_S, Monitor
@@ -128,6 +129,8 @@ class FleetOptions:
     """Zenoh over mutual TLS with access control (a CA and certificates made under run_dir/keys/tls/)."""
     track: str = "testbed"
     """The map: a built-in name or a track file (`shared.track_file`); the world and every car's config use it."""
+    relay: bool = True
+    """Every car has an e-stop relay on its ESC's power (`vehicle.drivers.relay`); False: cars without one."""
 
     def __post_init__(self) -> None:
         if self.cars < 1:
@@ -277,6 +280,7 @@ class Fleet:
         self.ultrasonic: list[UltrasonicEmulator] = []
         self.imu: list[ImuEmulator] = []
         self.motors: list[MotorEmulator] = []
+        self.relays: list[RelayEmulator] = []
         self._log_files: list[Any] = []
         self._stop_signal: int | None = None
         self.clock: ClockWriter | None = None
@@ -310,6 +314,9 @@ class Fleet:
                 "motor": "",  # filled once the motor port exists (below)
                 "ultrasonic": {m: p.path for m, p in us.ports.items()},
             })
+            if self.options.relay:
+                self.relays.append(RelayEmulator(self.world, car))
+                paths[-1]["relay"] = self.relays[-1].port.path
         return paths
 
     def start(self) -> None:
@@ -493,9 +500,15 @@ class Fleet:
         wall = time.time()
         for _ in range(max(0, due)):
             t = min(elapsed, (clock.steps_done + 1) * dt)
-            for motor in self.motors:
-                motor.poll(t)
+            self._poll_actuators(t)
             self._step(clock, t, dt, wall)
+
+    def _poll_actuators(self, t: float) -> None:
+        """What the cars wrote by `t`: the relays first (a power-on lets that tick's motor command act)."""
+        for relay in self.relays:
+            relay.poll(t)
+        for motor in self.motors:
+            motor.poll(t)
 
     def _step(self, clock: _RunClock, t: float, dt: float, wall: float) -> None:
         """One world step to time `t` (its truth stamped `wall`), the emulated clock (lockstep) moved to it, then
@@ -520,8 +533,7 @@ class Fleet:
                 return
             if late > LOCKSTEP_MAX_LEAD_S:  # emulated time fell behind real time: it does not race to catch up
                 clock.pace_origin += late - LOCKSTEP_MAX_LEAD_S
-            for motor in self.motors:
-                motor.poll(t)
+            self._poll_actuators(t)
             blockers = self._lockstep_blockers(clock, t)
             if blockers:
                 if clock.blocked_since is None:
@@ -612,6 +624,8 @@ class Fleet:
                 "motor_commands": motor.commands,
                 "motor_parse_errors": motor.parser.stats.checksum_errors + motor.parser.stats.bytes_skipped,
                 "motor_timeouts": motor.timeouts,
+                **({"relay_switches": self.relays[car].switches, "relay_cut_s": self.relays[car].cut_s}
+                   if self.relays else {}),
                 "faults_applied": {
                     inj.device: dict(inj.applied) for inj in self.injectors
                     if inj.applied and inj in (*us.injectors.values(), imu.injector, motor.injector)
@@ -641,7 +655,7 @@ class Fleet:
         if self.monitor is not None:
             self.monitor.close()
             self.monitor = None
-        for dev in (*self.ultrasonic, *self.imu, *self.motors):
+        for dev in (*self.ultrasonic, *self.imu, *self.motors, *self.relays):
             for port in (dev.ports.values() if isinstance(dev, UltrasonicEmulator) else [dev.port]):
                 port.close()
         for log in self._log_files:

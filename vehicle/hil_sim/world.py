@@ -69,6 +69,9 @@ class WorldConfig:
     """Nominal car; each car is drawn around it with `randomization`."""
     randomization: model.Randomization = field(default_factory=model.Randomization)
     """Spreads of friction, actuator lag and wheelbase across cars."""
+    coast_decel_mps2: float = 1.0
+    """Deceleration of a car whose ESC has no power (rolling and drivetrain friction; a guess for a 1/10 car
+    with a brushed motor, to be measured on the car: a roll-out from 1 m/s)."""
     range_noise_m: float = sensors.ULTRASONIC_NOISE_M
     """1-sigma ultrasonic range noise."""
     range_dropout: float = ULTRASONIC_DROPOUT
@@ -254,6 +257,8 @@ class World:
         self.command = np.zeros((n, model.CONTROL_DIM))
         """[N, 2] what each motor controller asks for: [speed set-point m/s, path curvature 1/m]."""
         self.applied = np.zeros((n, model.CONTROL_DIM))
+        self.powered = np.ones(n, dtype=bool)
+        """[N] the ESC has power (an e-stop relay, where the car has one, can cut it: `set_power`)."""
         self.x_dot = np.zeros((n, model.STATE_DIM))
         self.time_s = 0.0
         self.stopped = np.zeros(n, dtype=bool)
@@ -278,20 +283,36 @@ class World:
         return self.config.cars
 
     def set_command(self, car: int, speed_mps: float, steering_rad: float) -> None:
-        """The motor controller's outputs: ESC speed set-point and front-wheel angle (servo end stops apply)."""
+        """The motor controller's outputs: ESC speed set-point and front-wheel angle (servo end stops apply);
+        an unpowered car (`set_power`) ignores them."""
+        if not self.powered[car]:
+            return
         p = self.params
         delta = float(np.clip(steering_rad, -p.max_steer_rad[car], p.max_steer_rad[car]))
         self.command[car] = (speed_mps, model.curvature_from_steering(delta, p.wheelbase_m[car]))
 
+    def set_power(self, car: int, on: bool) -> None:
+        """Power the car's ESC (and the steering servo on its BEC) or cut it: unpowered, the car coasts at
+        `coast_decel_mps2` with its wheels where they were, whatever the motor controller outputs."""
+        if not on and self.powered[car]:
+            self.command[car, 0] = 0.0
+        self.powered[car] = on
+
     def step(self, dt: float, wall_time_s: float = 0.0) -> None:
         """Advance every car by dt (actuator and friction limits, RK4), detect contacts, log truth."""
         u = model.limit_command(self.command, self.x[:, 3], self.params)
+        off = ~self.powered
+        if off.any():  # a coasting car: the set-point that the lag turns into coast_decel_mps2, no steering change
+            u[off, 0] = self.x[off, 3] - self.config.coast_decel_mps2 * self.params.tau_speed_s[off]
+            u[off, 1] = self.applied[off, 1]
         u[self.stopped] = 0.0
         x_new = model.step_world(self.x, u, self.params, dt)
         x_new[:, 2] = wrap_angle(x_new[:, 2])
+        x_new[off, 3] = np.maximum(x_new[off, 3], 0.0)  # friction stops a coasting car; it does not reverse it
         x_new[self.stopped] = self.x[self.stopped]
         x_new[self.stopped, 3:] = 0.0
         self.x_dot = model.world_derivative(x_new, u, self.params)
+        self.x_dot[off & (x_new[:, 3] <= 0.0), 3] = 0.0  # a coasting car that has stopped does not decelerate
         self.x_dot[self.stopped] = 0.0
         self.x, self.applied = x_new, u
         self.time_s += dt

@@ -344,8 +344,9 @@ class Runtime:
         cut = self.brain.power_cut
         if cut.cut and not self._cut_logged:
             self._cut_logged = True
-            log.error("e-stop: ESC power cut after %.2f s in %s (%s); the car stays unpowered until the runtime "
-                      "restarts", self.cfg.safety.estop_after_s, cut.reason,
+            why = ("the Maestro's outputs do not follow its targets" if cut.reason == "outputs_ignored"
+                   else f"{self.cfg.safety.estop_after_s:.2f} s in {cut.reason}")
+            log.error("e-stop: ESC power cut (%s; %s); the car stays unpowered until the runtime restarts", why,
                       "relay open" if self.devices.relay is not None else "no relay configured: nothing cut")
         if self.first_command_s is None:
             self.first_command_s = now_s

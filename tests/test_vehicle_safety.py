@@ -764,7 +764,7 @@ def test_beams_on_time_are_never_judged_delayed():
 
 def test_the_power_is_cut_after_an_unbroken_stop_the_wheels_may_ignore_and_stays_cut():
     cut = PowerCut(after_s=0.5, closing_mps=0.2)
-    ticks = [(0.05 * i, "estimator_inconsistent" if 4 <= i < 12 else "ok") for i in range(20)]
+    ticks = [(0.05 * i, "estimator_inconsistent" if 4 <= i < 12 else "ok") for i in range(20)]  # 0.4 s
     assert not any(cut.update(t, state, 0.0) for t, state in ticks)  # 0.4 s of it, then a break: not cut
     for i in range(20, 40):
         if cut.update(0.05 * i, "range_ttc", 0.1):  # braking on the range, which no longer closes: obeyed
@@ -774,12 +774,14 @@ def test_the_power_is_cut_after_an_unbroken_stop_the_wheels_may_ignore_and_stays
     assert states.index(True) == 10 and cut.reason == "range_min_gap"  # 0.5 s after the ignored brake began
     assert cut.update(5.0, "ok", 0.0) and cut.view()["cut"]  # latched: a person resets an e-stop
     never = PowerCut(after_s=0.0, closing_mps=0.2)
-    assert not any(never.update(0.05 * i, "actuator_fault", 0.0, outputs_ignored=True) for i in range(100))
+    assert not any(never.update(0.05 * i, "estimator_inconsistent", 0.0, outputs_held=True) for i in range(100))
     proof = PowerCut(after_s=0.5, closing_mps=0.2)
-    assert proof.update(1.0, "actuator_fault", 0.0, outputs_ignored=True) and proof.reason == "outputs_ignored"
+    assert proof.update(1.0, "actuator_fault", 0.0, outputs_held=True) and proof.reason == "outputs_held"
+    writes_fail = PowerCut(after_s=0.5, closing_mps=0.2)  # the Maestro's own timeout brakes: no cut on that alone
+    assert not any(writes_fail.update(0.05 * i, "actuator_fault", 0.0) for i in range(100))
 
 
-def test_outputs_that_do_not_follow_their_targets_fail_the_readback_after_its_ticks():
+def test_outputs_that_do_not_follow_their_targets_fail_the_readback_and_a_held_throttle_is_told_apart():
     from marlcc.vehicle.health import OutputReadback
 
     rb = OutputReadback(tolerance_quarter_us=8, ticks=3)
@@ -788,13 +790,28 @@ def test_outputs_that_do_not_follow_their_targets_fail_the_readback_after_its_ti
     assert rb.check([6004, 6395])  # within the rounding
     for _ in range(2):
         rb.expect((6000, 6500))
-        assert rb.check([6000, 6400])  # held: 100 quarter-us off, but not yet 3 ticks in a row
+        assert rb.check([6000, 6400])  # 100 quarter-us off (throttle below its target), not yet 3 ticks in a row
     rb.expect((6000, 6500))
     assert not rb.check(None) and rb.mismatches == 2 and rb.unanswered == 1  # third bad tick: unanswered
+    assert not rb.held_forward  # below the target, then no answer: a slow or dead controller, not a held throttle
     rb.expect((6000, 6500))
     assert rb.check([6000, 6500]) and rb.ok  # follows again
     rb.expect(None)  # the write failed: nothing to compare
     assert rb.check(None) and rb.unanswered == 1
+    for target in (6450, 6400, 6350, 6300):  # the car brakes; the answered outputs stand still at 6500
+        rb.expect((6000, target))
+        rb.check([6000, 6500])
+    assert rb.held_forward and not rb.ok
+    lagging = OutputReadback(tolerance_quarter_us=8, ticks=3)
+    for target, answer in ((6450, 6500), (6400, 6480), (6350, 6440), (6300, 6400)):  # late but moving: not held
+        lagging.expect((6000, target))
+        lagging.check([6000, answer])
+    assert not lagging.held_forward and not lagging.ok
+    reversed_esc = OutputReadback(tolerance_quarter_us=8, ticks=3, throttle_sign=-1)
+    for target in (6050, 6100, 6150, 6200):  # a shorter pulse is faster: held at 6000 is above these targets
+        reversed_esc.expect((6000, target))
+        reversed_esc.check([6000, 6000])
+    assert reversed_esc.held_forward
     off = OutputReadback(tolerance_quarter_us=8, ticks=0)
     off.expect((6000, 6400))
-    assert off.expected is None and off.check([0, 0])
+    assert off.expected is None and off.check([0, 0]) and not off.held_forward

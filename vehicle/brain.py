@@ -75,8 +75,9 @@ class Sample:
     """front_closing_mps comes from two consecutive readings of one continuous target (no jump between them)."""
     actuator_ok: bool = True
     """The previous motor write went out, in time, and the outputs follow the targets."""
-    outputs_ignored: bool = False
-    """The Maestro's answered outputs have not followed its targets (`health.OutputReadback`): it does not obey."""
+    outputs_held: bool = False
+    """The Maestro's answered outputs stand still with the throttle above its target (`health.OutputReadback`):
+    it holds a forward throttle the car no longer asks for."""
 
     def to_dict(self) -> dict:
         return dict(self.__dict__)
@@ -87,7 +88,7 @@ class Sample:
         return cls(d["imu_accel_xy"], d["imu_gyro_z"], dict(d["ranges_new"]), dict(d["ranges_fresh"]),
                    d["front_closing_mps"], **ages, device_health=dict(d.get("device_health", {})),
                    front_rate_ok=bool(d.get("front_rate_ok", True)), actuator_ok=bool(d.get("actuator_ok", True)),
-                   outputs_ignored=bool(d.get("outputs_ignored", False)))
+                   outputs_held=bool(d.get("outputs_held", False)))
 
     def healthy(self, device: str) -> bool:
         """The device is healthy (a device the runtime gave no health for counts as healthy: old logs)."""
@@ -696,7 +697,7 @@ class CarBrain:
 
     def guard(self, decision: Decision, sample: Sample, dt: float) -> GuardedCommand:
         cmd = self.guard_state.apply(float(decision.command[0]), decision.steering_rad, self.guard_inputs(sample), dt)
-        self.power_cut.update(self.monitor.time_s, cmd.state, self.monitor.range_closing_mps, sample.outputs_ignored)
+        self.power_cut.update(self.monitor.time_s, cmd.state, self.monitor.range_closing_mps, sample.outputs_held)
         self.applied = np.array([cmd.speed_mps, float(curvature_from_steering(np.float64(cmd.steering_rad),
                                                                               self.params.wheelbase_m))])
         self.prev_virtual = np.asarray(decision.virtual, float) if cmd.state == "ok" else np.zeros(2)

@@ -255,8 +255,9 @@ class SafetySection:
     """A motor write that takes longer than this is late (an actuator fault for that tick)."""
     actuator_readback_ticks: int = 3
     """After every command the runtime asks the Maestro for its outputs (Get Position); this many ticks in a row
-    whose answer is missing or differs from the targets set: the outputs do not follow (actuator_fault). 0: do
-    not ask (a Maestro wired without its TX line)."""
+    whose answer is missing or differs from the targets set: the outputs do not follow (actuator_fault); this
+    many with the answered outputs standing still and the throttle above its target: the Maestro holds a
+    throttle (the e-stop cuts). 0: do not ask (a Maestro wired without its TX line)."""
     actuator_readback_tolerance_us: float = 2.0
     """How far (microseconds) an answered output may be from its target."""
     actuator_timeout_s: float = 0.5
@@ -290,10 +291,11 @@ class SafetySection:
     inconsistent_latch_window_s: float = 30.0
     """The window over which inconsistent_latch_events are counted."""
     estop_after_s: float = 0.25
-    """The e-stop relay (`devices.relay`) cuts the ESC's power once the car has been this long, without a break,
-    in a stop that says the wheels may not do as told (actuator_fault, estimator_inconsistent,
-    inconsistent_latched) or braking on its raw front range while that range still closes faster than
-    estop_closing_mps; the cut latches until the runtime restarts. 0: never cut."""
+    """The e-stop relay (`devices.relay`) cuts the ESC's power at once when the Maestro holds a forward throttle
+    the car does not ask for (its answered outputs), and once the car has been this long, without a break, in a
+    stop that says it does not move as told (estimator_inconsistent, inconsistent_latched) or braking on its
+    raw front range while that range still closes faster than estop_closing_mps; the cut latches until the
+    runtime restarts. 0: never cut."""
     estop_closing_mps: float = 0.2
     """A range brake with the range closing faster than this for estop_after_s is a brake the wheels ignore."""
     zero_speed_after_s: float = 1.0

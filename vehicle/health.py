@@ -146,17 +146,24 @@ class OutputReadback:
 
     Each tick `check` compares the positions the Maestro answered to the previous tick's request with the
     targets that tick set (`expect`). `ticks` mismatched or unanswered ticks in a row: the outputs do not follow
-    (a controller that holds its outputs, lags them, or no longer answers) -> `actuator_fault`. A Maestro that
-    held its outputs drove a car into a wall at 1 m/s 0.9 s after the onset, before the IMU showed anything.
+    (`ok` False -> `actuator_fault`). `held_forward`: the answered outputs have stood still for `ticks` ticks in
+    a row with the throttle above its target, so the controller holds a forward throttle the car no longer asks
+    for (a Maestro that held its outputs drove a car into a wall at 1 m/s 0.9 s after the onset, before the IMU
+    showed anything) -> the e-stop relay (`safety.PowerCut`). A controller that answers nothing, garbled or late
+    outputs is only `actuator_fault`: its own serial timeout sends the throttle to neutral, and the ESC brakes
+    harder than an unpowered car coasts.
     """
 
     tolerance_quarter_us: int
     """How far an answered position may be from its target (rounding; a channel speed limit would need more)."""
     ticks: int
     """Mismatched or unanswered ticks in a row that fail the check (0: no readback)."""
+    throttle_sign: int = 1
+    """+1 if a longer throttle pulse is faster (the calibration's us_per_unit > 0), else -1."""
     expected: tuple[int, int] | None = None
     """[steering, throttle] targets (quarter-us) of the latest request, None if none went out."""
     bad_in_row: int = 0
+    held_in_row: int = 0
     mismatches: int = 0
     unanswered: int = 0
     last_answer: list[int] | None = None
@@ -169,10 +176,15 @@ class OutputReadback:
     def ok(self) -> bool:
         return self.bad_in_row < self.ticks or not self.enabled
 
+    @property
+    def held_forward(self) -> bool:
+        return self.enabled and self.held_in_row >= self.ticks
+
     def check(self, answer: list[int] | None) -> bool:
         """One tick: the answer (None: none came) to the request of the previous tick; True while it follows."""
         if not self.enabled or self.expected is None:
             return True
+        before, held = self.last_answer, False
         if answer is None:
             self.unanswered += 1
             bad = True
@@ -180,7 +192,10 @@ class OutputReadback:
             self.last_answer = answer
             bad = max(abs(a - e) for a, e in zip(answer, self.expected, strict=True)) > self.tolerance_quarter_us
             self.mismatches += bad
+            held = (answer == before and
+                    self.throttle_sign * (answer[1] - self.expected[1]) > self.tolerance_quarter_us)
         self.bad_in_row = self.bad_in_row + 1 if bad else 0
+        self.held_in_row = self.held_in_row + 1 if held else 0
         return self.ok
 
     def expect(self, targets: tuple[int, int] | None) -> None:
@@ -188,5 +203,6 @@ class OutputReadback:
         self.expected = targets if self.enabled else None
 
     def view(self) -> dict:
-        return {"ok": self.ok, "mismatches": self.mismatches, "unanswered": self.unanswered,
-                "last_answer": self.last_answer, "expected": None if self.expected is None else list(self.expected)}
+        return {"ok": self.ok, "held_forward": self.held_forward, "mismatches": self.mismatches,
+                "unanswered": self.unanswered, "last_answer": self.last_answer,
+                "expected": None if self.expected is None else list(self.expected)}

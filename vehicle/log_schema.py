@@ -79,7 +79,7 @@ SAMPLE = _object({
     "imu_age_s": _NULLABLE_REAL, "ranges_age_s": _NULLABLE_REAL,
     "device_health": {"type": "object", "additionalProperties": {"type": "string"},
                       "description": "device -> ok or why not"},
-    "front_rate_ok": {"type": "boolean"}, "actuator_ok": {"type": "boolean"}, "outputs_ignored": {"type": "boolean"},
+    "front_rate_ok": {"type": "boolean"}, "actuator_ok": {"type": "boolean"}, "outputs_held": {"type": "boolean"},
 }, "the device inputs of the tick", required=("imu_accel_xy", "imu_gyro_z", "ranges_new", "ranges_fresh",
                                                "front_closing_mps"))
 

@@ -101,7 +101,8 @@ class Devices:
         self.front_rate_ok = False
         self.actuator_ok = True
         """The latest motor write went out in time and the outputs follow the targets (set by Runtime.actuate)."""
-        self.readback = OutputReadback(round(4 * s.actuator_readback_tolerance_us), s.actuator_readback_ticks)
+        self.readback = OutputReadback(round(4 * s.actuator_readback_tolerance_us), s.actuator_readback_ticks,
+                                       1 if cfg.calibration.throttle.us_per_unit > 0 else -1)
         """Whether the Maestro's answered outputs follow the targets."""
 
     def start(self) -> None:
@@ -135,7 +136,7 @@ class Devices:
     def sample(self, now_s: float, health: InputHealth, ranges_stale_s: float, moving: bool = True) -> Sample:
         """What the devices gave since the previous tick, with every device's health (`moving`: the car is
         commanded to move, so a beam that repeats itself is stuck)."""
-        out = Sample(actuator_ok=self.actuator_ok, outputs_ignored=not self.readback.ok)
+        out = Sample(actuator_ok=self.actuator_ok, outputs_held=self.readback.held_forward)
         packets = self.imu.drain()
         for _, p in packets:
             if p.kind in self.imu_frozen:
@@ -344,7 +345,7 @@ class Runtime:
         cut = self.brain.power_cut
         if cut.cut and not self._cut_logged:
             self._cut_logged = True
-            why = ("the Maestro's outputs do not follow its targets" if cut.reason == "outputs_ignored"
+            why = ("the Maestro holds a forward throttle the car does not ask for" if cut.reason == "outputs_held"
                    else f"{self.cfg.safety.estop_after_s:.2f} s in {cut.reason}")
             log.error("e-stop: ESC power cut (%s; %s); the car stays unpowered until the runtime restarts", why,
                       "relay open" if self.devices.relay is not None else "no relay configured: nothing cut")

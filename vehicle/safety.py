@@ -193,15 +193,17 @@ class SafetyGuard:
         return GuardedCommand(speed_mps, steering_rad, state)
 
 
-POWER_CUT_STOPS = ("actuator_fault", "inconsistent_latched", "estimator_inconsistent")
-"""Stops that say the wheels may not do as they are told."""
+POWER_CUT_STOPS = ("inconsistent_latched", "estimator_inconsistent")
+"""Stops that say the car does not move as it is told. Not `actuator_fault` alone: a Maestro that fails its
+writes or garbles them sends the throttle to neutral by its own serial timeout, and a braking ESC stops the car
+sooner than an unpowered one coasts (cutting on it turned the motor:garbage cell into a wall contact)."""
 POWER_CUT_BRAKES = ("range_min_gap", "range_ttc")
 
 
 @dataclass
 class PowerCut:
-    """Whether the e-stop relay cuts the ESC's power: at once when the motor controller's answered outputs do not
-    follow its targets (`health.OutputReadback`: proof it does not obey); else once the guard has been, for
+    """Whether the e-stop relay cuts the ESC's power: at once when the motor controller holds a forward throttle
+    the car no longer asks for (`health.OutputReadback.held_forward`); else once the guard has been, for
     `after_s` without a break, in a stop of POWER_CUT_STOPS, or in a raw-range brake while that range still
     closes faster than `closing_mps` (a brake the wheels ignore). The cut latches until the runtime restarts: an
     e-stop is reset by a person who has looked at the car. `after_s` 0: never cut."""
@@ -219,12 +221,12 @@ class PowerCut:
     def cut(self) -> bool:
         return self.cut_s is not None
 
-    def update(self, now_s: float, state: str, range_closing_mps: float, outputs_ignored: bool = False) -> bool:
+    def update(self, now_s: float, state: str, range_closing_mps: float, outputs_held: bool = False) -> bool:
         """One guard tick: True while the power is (now) cut."""
         if self.cut:
             return True
-        if outputs_ignored and self.after_s > 0.0:
-            self.cut_s, self.reason = now_s, "outputs_ignored"
+        if outputs_held and self.after_s > 0.0:
+            self.cut_s, self.reason = now_s, "outputs_held"
             return True
         ignored = state in POWER_CUT_STOPS or (state in POWER_CUT_BRAKES and range_closing_mps > self.closing_mps)
         if not ignored or self.after_s <= 0.0:

@@ -815,3 +815,11 @@ def test_outputs_that_do_not_follow_their_targets_fail_the_readback_and_a_held_t
     off = OutputReadback(tolerance_quarter_us=8, ticks=0)
     off.expect((6000, 6400))
     assert off.expected is None and off.check([0, 0]) and not off.held_forward
+
+
+def test_a_car_stopping_for_its_actuator_keeps_steering_and_one_stopping_for_its_belief_holds_the_wheels():
+    for inputs, steers in ((healthy(actuator_ok=False), True), (healthy(estimator_consistent=False), False)):
+        g = moving_guard()
+        g.last_steering_rad = 0.0
+        cmd = g.apply(0.8, 0.3, inputs, 0.5)  # the lane keeping asks for 0.3 rad at a bend's entry
+        assert cmd.speed_mps < 0.8 and (cmd.steering_rad > 0.0) == steers, (inputs, cmd)

@@ -5,8 +5,8 @@ In order (the first that applies names the guard state):
 2. a reason to stop -> controlled stop: the speed set-point ramps down at `stop_decel_mps2`, the steering
    holds its last value (a car on a loop that straightened its wheels would leave the lane), except in
    `actuator_fault` (STEER_WHILE_STOPPING), where the belief is sound and the car keeps its lane while it
-   stops. Reasons, in order: a device has not yet shown its rate for a whole window after start-up (`starting`); the last
-   motor write failed or was late (`actuator_fault`); the estimator is invalid
+   stops. Reasons, in order: a device has not yet shown its rate for a whole window after start-up
+   (`starting`); the last motor write failed or was late (`actuator_fault`); the estimator is invalid
    (`max_position_std_m`) or inconsistent with the IMU (`estimator_inconsistent`: IMU updates rejected
    tick after tick; `inconsistent_latched` once that stop began `inconsistent_latch_events` times within
    `inconsistent_latch_window_s`: the car then stays stopped until the runtime restarts), and after that

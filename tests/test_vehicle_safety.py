@@ -795,7 +795,11 @@ def test_outputs_that_do_not_follow_their_targets_fail_the_readback_and_a_held_t
     assert not rb.check(None) and rb.mismatches == 2 and rb.unanswered == 1  # third bad tick: unanswered
     assert not rb.held_forward  # below the target, then no answer: a slow or dead controller, not a held throttle
     rb.expect((6000, 6500))
-    assert rb.check([6000, 6500]) and rb.ok  # follows again
+    assert not rb.check([6000, 6500])  # one good answer does not clear it (a held output the target met again)
+    for _ in range(2):
+        rb.expect((6000, 6500))
+        rb.check([6000, 6500])
+    assert rb.ok  # three good ticks in a row: it follows again
     rb.expect(None)  # the write failed: nothing to compare
     assert rb.check(None) and rb.unanswered == 1
     for target in (6450, 6400, 6350, 6300):  # the car brakes; the answered outputs stand still at 6500

@@ -163,6 +163,10 @@ class OutputReadback:
     expected: tuple[int, int] | None = None
     """[steering, throttle] targets (quarter-us) of the latest request, None if none went out."""
     bad_in_row: int = 0
+    good_in_row: int = 0
+    failed: bool = False
+    """The check failed and has not since seen `ticks` good ticks in a row (a held output that the targets happen
+    to meet again for a tick is still held: the fault does not flicker off while the car slows)."""
     held_in_row: int = 0
     mismatches: int = 0
     unanswered: int = 0
@@ -174,7 +178,7 @@ class OutputReadback:
 
     @property
     def ok(self) -> bool:
-        return self.bad_in_row < self.ticks or not self.enabled
+        return not self.failed or not self.enabled
 
     @property
     def held_forward(self) -> bool:
@@ -194,7 +198,11 @@ class OutputReadback:
             self.mismatches += bad
             held = (answer == before and
                     self.throttle_sign * (answer[1] - self.expected[1]) > self.tolerance_quarter_us)
-        self.bad_in_row = self.bad_in_row + 1 if bad else 0
+        self.bad_in_row, self.good_in_row = (self.bad_in_row + 1, 0) if bad else (0, self.good_in_row + 1)
+        if self.bad_in_row >= self.ticks:
+            self.failed = True
+        elif self.good_in_row >= self.ticks:
+            self.failed = False
         self.held_in_row = self.held_in_row + 1 if held else 0
         return self.ok
 

@@ -124,7 +124,7 @@ def test_fleet_one_imu_stuck_stops_that_car_and_the_queue_behind_it_without_cont
 
 
 def test_fleet_front_beam_off_and_motor_off_end_in_controlled_stops_without_contact(tmp_path):
-    """Car 4's Maestro outputs neutral from 10 s to 20 s (its writes still go out: only the IMU can tell), car 2's
+    """Car 4's Maestro outputs neutral from 10 s to 20 s (its writes still go out; it answers no readback), car 2's
     front range finder dies at 30 s. Both stop under control; nobody touches anybody. That car 4 drives on once
     its motor is back is not checked: the re-localisation brings it back in some runs, in others it ends the run
     stopped in pose_suspect or front_fault (safe but not available; README, issue 10). Before pose_suspect it
@@ -140,8 +140,10 @@ def test_fleet_front_beam_off_and_motor_off_end_in_controlled_stops_without_cont
     # (its crawl before the stop shows as front_degraded only when no brake overrides it: a car already braking
     # for the queue behind car 4 counts min_gap ticks instead; the crawl itself is tested in test_vehicle_safety)
     assert report["cars"]["2"]["device_health"]["ultrasonic.front"] == "low_rate"
-    assert report["cars"]["4"]["guard_counts"]["estimator_inconsistent"] > 0
-    assert report["cars"]["4"]["safety"]["inconsistent_events"] >= 1
+    # the dead Maestro answers no Get Position: actuator_fault for the outage (before the readback, the IMU's
+    # checks found it, estimator_inconsistent); it comes back and answers again
+    assert report["cars"]["4"]["guard_counts"]["actuator_fault"] > 15 * 5
+    assert all(report["cars"][c]["guard_counts"]["actuator_fault"] < 5 for c in ("0", "1", "3"))
     assert all(report["cars"][c]["guard_counts"]["estimator_inconsistent"] == 0 for c in ("0", "1", "3"))
 
 

@@ -827,3 +827,18 @@ def test_a_car_stopping_for_its_actuator_keeps_steering_and_one_stopping_for_its
         g.last_steering_rad = 0.0
         cmd = g.apply(0.8, 0.3, inputs, 0.5)  # the lane keeping asks for 0.3 rad at a bend's entry
         assert cmd.speed_mps < 0.8 and (cmd.steering_rad > 0.0) == steers, (inputs, cmd)
+
+
+@pytest.mark.parametrize("relay", ["", "/dev/null"])
+def test_only_a_car_whose_relay_cut_the_power_predicts_an_unpowered_car(relay):
+    b = brain()
+    b.cfg.devices.relay = relay
+    b.estimator.reset(np.array([0.2, 0.0, 0.0, 0.8, 0.0]), np.diag([1e-4] * 5))
+    b.applied = np.array([0.8, 0.0])
+    held = Sample(imu_accel_xy=[0.0, 0.0], imu_gyro_z=0.0, imu_age_s=0.01, ranges_age_s=0.05,
+                  device_health=dict(ALL_OK), outputs_held=True)
+    b.estimate(0.05, held)
+    b.guard(b.linearize(None, np.zeros(2), "cacc"), held, 0.05)
+    assert b.power_cut.cut  # the guard decides either way (and the status says so)
+    b.estimate(0.05, held)
+    assert (b.applied[0] == 0.0) == bool(relay)  # without a relay nothing was cut: the wheels still get the command

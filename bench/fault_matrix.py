@@ -52,6 +52,9 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("out/fault_matrix"))
     ap.add_argument("--json", type=Path)
     ap.add_argument("--no-relay", action="store_true", help="cars without the e-stop relay (marlcc-hil --no-relay)")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", dest="settings",
+                    help="a config setting of every car (marlcc-hil fleet --set; repeatable), e.g. "
+                         "safety.beam_lag_max_s=0")
     args = ap.parse_args()
     cells = [c for c in all_cells() if any(p == "all" or fnmatch.fnmatch(c, p) for p in args.cells)]
     rows = []
@@ -62,7 +65,8 @@ def main() -> None:
         spec = fault_spec(cell, args.car, args.start, args.end)
         link = cell in LINK_CELLS
         row = fleet_runs.run(args.out / cell.replace(":", "-"), args.controller, args.seed, args.duration, (spec,),
-                             fault_car=args.car, fault_start_s=0.0 if link else args.start, relay=not args.no_relay)
+                             fault_car=args.car, fault_start_s=0.0 if link else args.start, relay=not args.no_relay,
+                             settings=tuple(args.settings))
         row["cell"] = cell
         rows.append(row)
         fleet_runs.write_json(rows, args.json, car=args.car, start_s=args.start, end_s=args.end,

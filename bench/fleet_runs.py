@@ -40,7 +40,7 @@ def guard_changes(log_path: Path) -> list[tuple[float, str, str]]:
 def run(run_dir: Path, controller: str = "policy", seed: int = 0, duration_s: float = 60.0,
         faults: tuple[str, ...] = (), cars: int = 5, target_speed: float | None = 0.9,
         fault_car: int | None = None, fault_start_s: float | None = None, track: str = "testbed",
-        relay: bool = True) -> dict:
+        relay: bool = True, settings: tuple[str, ...] = ()) -> dict:
     """Run one fleet and return its row (see the module docstring)."""
     run_dir.mkdir(parents=True, exist_ok=True)
     report_path = run_dir / "report.json"
@@ -53,11 +53,14 @@ def run(run_dir: Path, controller: str = "policy", seed: int = 0, duration_s: fl
         cmd.append("--no-relay")
     for spec in faults:
         cmd += ["--fault", spec]
+    for spec in settings:
+        cmd += ["--set", spec]
     t0 = time.monotonic()
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=duration_s + 300)
     wall = time.monotonic() - t0
     (run_dir / "launcher.log").write_text(proc.stdout + proc.stderr)
     row: dict = {"controller": controller, "seed": seed, "track": track, "faults": list(faults), "relay": relay,
+                 "settings": list(settings),
                  "exit_code": proc.returncode,
                  "wall_s": round(wall, 1)}
     if not report_path.exists():

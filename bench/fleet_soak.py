@@ -43,6 +43,9 @@ def main() -> None:
     ap.add_argument("--track", default="testbed", help="map: testbed, ring or a track file (default testbed)")
     ap.add_argument("--out", type=Path, default=Path("out/soak"))
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", dest="settings",
+                    help="a config setting of every car (marlcc-hil fleet --set; repeatable), e.g. "
+                         "safety.beam_lag_max_s=0")
     args = ap.parse_args()
     speed = None if args.target_speed == "runtime" else float(args.target_speed)
     rows = []
@@ -51,7 +54,8 @@ def main() -> None:
     for controller in args.controllers:
         for seed in seeds(args.seeds):
             row = fleet_runs.run(args.out / f"{controller}-{seed}", controller, seed, args.duration,
-                                 faults=tuple(args.fault), target_speed=speed, track=args.track)
+                                 faults=tuple(args.fault), target_speed=speed, track=args.track,
+                                 settings=tuple(args.settings))
             rows.append(row)
             fleet_runs.write_json(rows, args.json, duration_s=args.duration)
             states = "; ".join(f"{c}: " + ", ".join(f"{k} x{n}" for k, n in s.items() if k != "ok")

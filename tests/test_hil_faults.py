@@ -8,7 +8,7 @@ import pytest
 
 from marlcc.vehicle import config as car_config
 from marlcc.vehicle.hil_sim import faults as F
-from marlcc.vehicle.hil_sim.fleet import FleetOptions, car_config_dict
+from marlcc.vehicle.hil_sim.fleet import FleetOptions, car_config_dict, parse_setting
 
 SCENARIOS = pathlib.Path(F.__file__).parent / "fault_scenarios"
 
@@ -130,3 +130,21 @@ def test_link_faults_go_to_the_runtime_receive_path_config():
     assert cfg.peers.inject_loss == 0.25 and cfg.peers.inject_delay_s == 0.05
     assert cfg.zenoh.listen == ["tcp/127.0.0.1:7002"] and cfg.zenoh.connect == ["tcp/127.0.0.1:7001"]
     assert cfg.car.start_s_m == 3.0 and not cfg.zenoh.multicast
+
+
+def test_fleet_settings_reach_every_car_config_and_bad_ones_are_refused():
+    opts = FleetOptions(cars=2, settings=("safety.beam_lag_max_s=0", "cacc.time_headway_s = 0.8",
+                                          'policy.controller="cacc"'))
+    data = car_config_dict(0, opts, 1.0, [7001, 7002, 7003], {"imu": "/dev/pts/1", "motor": "/dev/pts/2",
+                                                              "ultrasonic": {"front": "/dev/pts/3"}},
+                           "hiltest", pathlib.Path("/tmp"))
+    cfg = car_config.from_dict(data)
+    assert cfg.safety.beam_lag_max_s == 0 and cfg.cacc.time_headway_s == 0.8 and cfg.policy.controller == "cacc"
+    assert parse_setting("record.directory=out/x") == ("record", "directory", "out/x")  # a bare word: a string
+    for bad in ("safety.beam_lag_max_s", "beam_lag_max_s=0", "safety.=1", "a.b.c=1"):
+        with pytest.raises(ValueError, match="SECTION.KEY=VALUE"):
+            FleetOptions(cars=2, settings=(bad,))
+    unknown = car_config_dict(0, FleetOptions(cars=2, settings=("safety.no_such_key=1",)), 1.0, [7001, 7002, 7003],
+                              {"imu": "/dev/pts/1", "motor": "/dev/pts/2"}, "hiltest", pathlib.Path("/tmp"))
+    with pytest.raises(car_config.ConfigError, match="no_such_key: unknown key"):
+        car_config.from_dict(unknown)

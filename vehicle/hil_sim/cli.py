@@ -49,6 +49,9 @@ def _add_run_arguments(p: argparse.ArgumentParser, spawn: bool) -> None:
     p.add_argument("--no-relay", action="store_true",
                    help="cars without the e-stop relay on the ESC's power (devices.relay): a motor controller that "
                         "holds its outputs cannot be stopped")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", dest="settings",
+                   help="a config setting of every car, after the fleet's own (repeatable; VALUE in TOML), e.g. "
+                        "--set safety.beam_lag_max_s=0: one parameter's A/B over seeds without editing code")
     p.add_argument("--startup-timeout", type=float, default=40.0 if spawn else 600.0,
                    help="seconds for every car to come up")
 
@@ -84,7 +87,7 @@ def options_from_args(args: argparse.Namespace) -> FleetOptions:
         time_mode=args.time, runtime_niceness=args.runtime_niceness, run_dir=args.run_dir,
         target_speed_mps=args.target_speed, startup_timeout_s=args.startup_timeout,
         record=not args.no_record, spawn=args.command == "fleet", tls=args.tls, track=args.track,
-        relay=not args.no_relay,
+        relay=not args.no_relay, settings=tuple(args.settings),
     )
 
 

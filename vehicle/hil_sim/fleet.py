@@ -30,6 +30,7 @@ import resource
 import signal
 import subprocess
 import time
+import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -131,6 +132,9 @@ class FleetOptions:
     """The map: a built-in name or a track file (`shared.track_file`); the world and every car's config use it."""
     relay: bool = True
     """Every car has an e-stop relay on its ESC's power (`vehicle.drivers.relay`); False: cars without one."""
+    settings: tuple[str, ...] = ()
+    """SECTION.KEY=VALUE config settings of every car (`parse_setting`), after the fleet's own: an A/B of one
+    parameter over seeds without editing the code, e.g. safety.beam_lag_max_s=0."""
 
     def __post_init__(self) -> None:
         if self.cars < 1:
@@ -147,6 +151,23 @@ class FleetOptions:
         for fault in self.faults:
             if fault.car != F.ALL_CARS and fault.car >= self.cars:
                 raise ValueError(f"fault on car {fault.car}: the fleet has cars 0..{self.cars - 1}")
+        for spec in self.settings:
+            parse_setting(spec)
+
+
+def parse_setting(spec: str) -> tuple[str, str, Any]:
+    """'SECTION.KEY=VALUE' -> (section, key, value): VALUE is a TOML value (0.05, true, [1, 2], "x"); anything
+    that does not parse as one is a string. Raises ValueError naming the spec; the runtime's schema then
+    checks the section, the key and the type (`vehicle.config.from_dict`)."""
+    name, sep, text = spec.partition("=")
+    section, dot, key = name.strip().partition(".")
+    if not sep or not dot or not section or not key or "." in key:
+        raise ValueError(f"--set {spec!r}: expected SECTION.KEY=VALUE, e.g. safety.beam_lag_max_s=0")
+    try:
+        value = tomllib.loads(f"v = {text.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = text.strip()
+    return section, key, value
 
 
 def car_config_dict(car: int, options: FleetOptions, start_s_m: float, ports: list[int], device_paths: dict,
@@ -171,6 +192,9 @@ def car_config_dict(car: int, options: FleetOptions, start_s_m: float, ports: li
         data["policy"]["path"] = str(Path(options.policy_path).resolve())
     if options.target_speed_mps is not None:
         data["car"]["target_speed_mps"] = float(options.target_speed_mps)
+    for spec in options.settings:
+        section, key, value = parse_setting(spec)
+        data.setdefault(section, {})[key] = value
     return data
 
 

@@ -822,7 +822,8 @@ def test_outputs_that_do_not_follow_their_targets_fail_the_readback_and_a_held_t
 
 
 def test_a_car_stopping_for_its_actuator_keeps_steering_and_one_stopping_for_its_belief_holds_the_wheels():
-    for inputs, steers in ((healthy(actuator_ok=False), True), (healthy(estimator_consistent=False), False)):
+    for inputs, steers in ((healthy(actuator_ok=False), True), (healthy(imu_age_s=1.0), True),
+                           (healthy(imu_ok=False), True), (healthy(estimator_consistent=False), False)):
         g = moving_guard()
         g.last_steering_rad = 0.0
         cmd = g.apply(0.8, 0.3, inputs, 0.5)  # the lane keeping asks for 0.3 rad at a bend's entry
@@ -842,3 +843,27 @@ def test_only_a_car_whose_relay_cut_the_power_predicts_an_unpowered_car(relay):
     assert b.power_cut.cut  # the guard decides either way (and the status says so)
     b.estimate(0.05, held)
     assert (b.applied[0] == 0.0) == bool(relay)  # without a relay nothing was cut: the wheels still get the command
+
+
+@pytest.mark.parametrize("relay", ["", "/dev/null"])
+def test_an_unpowered_car_stands_in_its_belief_whatever_a_biased_gyro_says(relay):
+    # imu:wrong in the fault matrix: the gyro reads +0.3 rad/s. The car stops (estimator_inconsistent), the relay
+    # cuts the ESC; the IMU is never quiet, so the zero-speed rule that asks it never fired, and the standing car
+    # believed 0.05 m/s in a loop (the gyro explained as v x the held steering) for the rest of the run.
+    b = brain()
+    b.cfg.devices.relay = relay
+    b.estimator.reset(np.array([2.3, 0.0, 0.0, 0.05, 0.04]), np.diag([1e-4, 1e-4, 1e-3, 0.05, 0.05]))
+    b.applied = np.array([0.0, 1 / 1.2])  # stopped in the loop, the steering held at its curvature
+    b.power_cut.cut_s, b.power_cut.reason = 0.0, "estimator_inconsistent"
+    biased = Sample(imu_accel_xy=[0.0, 0.0], imu_gyro_z=0.3, imu_age_s=0.01, ranges_age_s=0.05,
+                    device_health=dict(ALL_OK))
+    for _ in range(int(LIM.unpowered_stop_s / 0.05) + 1):  # the coast: the IMU is still asked
+        b.estimate(0.05, biased)
+    s_then = b.estimator.mean[0]
+    for _ in range(340):  # 17 s more standing
+        b.estimate(0.05, biased)
+    drift = abs(b.estimator.mean[0] - s_then)
+    if relay:
+        assert b.estimator.counters.zero_speed_updates >= 340 and drift < 0.01 and abs(b.estimator.mean[3]) < 0.01
+    else:  # no relay, nothing was cut: the car may still be driven (a held throttle), the IMU stays its witness
+        assert b.estimator.counters.zero_speed_updates == 0 and drift > 0.3  # and the belief runs on

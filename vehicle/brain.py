@@ -510,12 +510,22 @@ class CarBrain:
         return (len(mon.yaw_residuals) == YAW_RESIDUAL_TICKS
                 and abs(sum(mon.yaw_residuals)) > lim.imu_yaw_bias_radps * YAW_RESIDUAL_TICKS)
 
+    def unpowered_for_s(self) -> float:
+        """How long the e-stop relay has had the ESC unpowered (-inf: it has not; a car without a relay never is)."""
+        cut_s = self.power_cut.cut_s
+        if cut_s is None or not self.cfg.devices.relay:
+            return -math.inf
+        return self.monitor.time_s - cut_s
+
     def _zero_speed(self, sample: Sample) -> bool:
-        """What the Maestro holds (`applied`: the last command that went out, neutral after its timeout) has been 0
-        long enough for the car to have stopped, and the IMU is quiet. A late or failed write does not restart
+        """The ESC has been unpowered for safety.unpowered_stop_s; or what the Maestro holds (`applied`: the last
+        command that went out, neutral after its timeout) has been 0 long enough for the car to have stopped, and
+        the IMU is quiet. A late or failed write does not restart
         the wait: the Maestro still holds the 0 it had (a fleet test's car lost a third of its zero-speed ticks to
         late writes on a loaded machine)."""
         lim, mon = self.cfg.safety, self.monitor
+        if self.unpowered_for_s() >= lim.unpowered_stop_s:
+            return True  # no power to the wheels for long enough to have coasted to a stop: an IMU cannot say more
         if self.applied[0] > 0.0:
             mon.zero_command_since_s = None
             return False

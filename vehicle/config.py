@@ -298,6 +298,12 @@ class SafetySection:
     runtime restarts. 0: never cut."""
     estop_closing_mps: float = 0.2
     """A range brake with the range closing faster than this for estop_after_s is a brake the wheels ignore."""
+    unpowered_stop_s: float = 3.0
+    """This long after the e-stop relay cut the ESC's power the car stands, whatever its IMU says: the belief
+    takes speed and yaw rate 0 every tick (`vehicle.brain`). An unpowered car cannot drive; a 2 m/s one coasting
+    at 1 m/s^2 (the HIL world's coast, a guess: measure your car's) stops within 2 s. Most cuts follow an IMU the
+    estimator disagrees with: a gyro biased by 0.3 rad/s, which is never quiet, kept a cut car's believed speed
+    at 0.05 m/s in the fault matrix and its belief ran 3.5 m along the track in 45 s of standing."""
     zero_speed_after_s: float = 1.0
     """Commanded speed 0 for this long and a quiet IMU (or none to ask): the belief takes speed and yaw rate 0."""
     quiet_gyro_radps: float = 0.05

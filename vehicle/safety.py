@@ -4,12 +4,12 @@ In order (the first that applies names the guard state):
 1. non-finite command -> controlled stop (`nonfinite`), counted;
 2. a reason to stop -> controlled stop: the speed set-point ramps down at `stop_decel_mps2`, the steering
    holds its last value (a car on a loop that straightened its wheels would leave the lane), except in
-   `actuator_fault` (STEER_WHILE_STOPPING), where the belief is sound and the car keeps its lane while it
-   stops. Reasons, in order: a device has not yet shown its rate for a whole window after start-up
-   (`starting`); the last motor write failed or was late (`actuator_fault`); the estimator is invalid
-   (`max_position_std_m`) or inconsistent with the IMU (`estimator_inconsistent`: IMU updates rejected
-   tick after tick; `inconsistent_latched` once that stop began `inconsistent_latch_events` times within
-   `inconsistent_latch_window_s`: the car then stays stopped until the runtime restarts), and after that
+   `actuator_fault`, `imu_stale` and `imu_fault` (STEER_WHILE_STOPPING), where the belief is sound and the
+   car keeps its lane while it stops. Reasons, in order: a device has not yet shown its rate for a whole
+   window after start-up (`starting`); the last motor write failed or was late (`actuator_fault`); the
+   estimator is invalid (`max_position_std_m`) or inconsistent with the IMU (`estimator_inconsistent`: IMU
+   updates rejected tick after tick; `inconsistent_latched` once that stop began `inconsistent_latch_events`
+   times within `inconsistent_latch_window_s`: the car then stays stopped until the runtime restarts), and after that
    until its ranges place it again, re-localised or verified in place (`pose_suspect`: the belief may have
    run on while the car stood; driving on it took a car 0.9 m off its place for 13 s, and one into a wall);
    the IMU is stale or unhealthy (`imu_stale`, `imu_fault`: wrong rate, frozen, garbage); no healthy side
@@ -45,10 +45,12 @@ STOP_REASONS = ("starting", "actuator_fault", "estimator_invalid", "inconsistent
                 "pose_suspect", "imu_stale", "imu_fault", "ranges_stale", "ranges_fault", "front_fault")
 CREEP_MPS = 0.05
 """A stopping speed below this is 0 (no creeping up to the car ahead)."""
-STEER_WHILE_STOPPING = ("actuator_fault",)
-"""Stops during which the car keeps steering on its belief (the belief is sound; it is the motor controller that
-may not obey): held wheels at a bend's entry took a stopping car into the wall (motor:garbage). Every other stop
-holds the steering, the belief being in doubt."""
+STEER_WHILE_STOPPING = ("actuator_fault", "imu_stale", "imu_fault")
+"""Stops during which the car keeps steering on its belief: the belief is sound, it is the motor controller that
+may not obey (held wheels at a bend's entry took a stopping car into the wall, motor:garbage), or the IMU that
+went missing or bad (the ranges and the command carry the belief through the stop: an IMU that froze at a loop's
+entry, imu:stuck, sent a car stopping with held wheels into the wall at 0.24 m/s). Every other stop holds the
+steering, the belief being in doubt."""
 BRAKES = ("range_min_gap", "range_ttc", "min_gap", "ttc_brake")
 STATES = ("ok", "nonfinite", *STOP_REASONS, "front_degraded", *BRAKES)
 

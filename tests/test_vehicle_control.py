@@ -104,19 +104,21 @@ def test_guard_passes_a_healthy_command_within_rate_limits():
     assert out.steering_rad == pytest.approx(0.1 - SafetySection().steer_rate_radps * 0.05)
 
 
-@pytest.mark.parametrize("inputs, state", [
-    (healthy(estimator_valid=False), "estimator_invalid"),
-    (healthy(imu_age_s=1.0), "imu_stale"),
-    (healthy(ranges_age_s=math.inf), "ranges_stale"),
+@pytest.mark.parametrize("inputs, state, steers", [
+    (healthy(estimator_valid=False), "estimator_invalid", False),
+    (healthy(imu_age_s=1.0), "imu_stale", True),  # the belief is sound: it keeps the lane while it stops
+    (healthy(ranges_age_s=math.inf), "ranges_stale", False),
 ])
-def test_guard_brings_the_car_to_a_controlled_stop(inputs, state):
+def test_guard_brings_the_car_to_a_controlled_stop(inputs, state, steers):
     g = guard()
     g.last_speed_mps, g.last_steering_rad = 1.0, 0.2
     speeds = []
     for _ in range(30):
         out = g.apply(1.0, -0.3, inputs, 0.05)
-        assert out.state == state and out.steering_rad == pytest.approx(0.2)
+        assert out.state == state
+        assert out.steering_rad < 0.2 if steers else out.steering_rad == pytest.approx(0.2)
         speeds.append(out.speed_mps)
+    assert (out.steering_rad == pytest.approx(-0.3)) == steers  # the asked steering, rate-limited on the way
     decel = SafetySection().stop_decel_mps2
     assert speeds[0] == pytest.approx(1.0 - decel * 0.05)
     assert speeds[-1] == 0.0 and all(b <= a for a, b in zip(speeds, speeds[1:], strict=False))

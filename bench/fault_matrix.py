@@ -52,9 +52,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("out/fault_matrix"))
     ap.add_argument("--json", type=Path)
     ap.add_argument("--no-relay", action="store_true", help="cars without the e-stop relay (marlcc-hil --no-relay)")
-    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", dest="settings",
-                    help="a config setting of every car (marlcc-hil fleet --set; repeatable), e.g. "
-                         "safety.beam_lag_max_s=0")
+    fleet_runs.add_set_argument(ap)
     args = ap.parse_args()
     cells = [c for c in all_cells() if any(p == "all" or fnmatch.fnmatch(c, p) for p in args.cells)]
     rows = []

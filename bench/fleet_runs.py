@@ -37,6 +37,13 @@ def guard_changes(log_path: Path) -> list[tuple[float, str, str]]:
     return out
 
 
+def add_set_argument(ap) -> None:
+    """`--set SECTION.KEY=VALUE` (repeatable) of a bench, passed on to `marlcc-hil fleet --set` (`run`'s settings)."""
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", dest="settings",
+                    help="a config setting of every car (marlcc-hil fleet --set; repeatable), e.g. "
+                         "safety.beam_lag_max_s=0")
+
+
 def run(run_dir: Path, controller: str = "policy", seed: int = 0, duration_s: float = 60.0,
         faults: tuple[str, ...] = (), cars: int = 5, target_speed: float | None = 0.9,
         fault_car: int | None = None, fault_start_s: float | None = None, track: str = "testbed",

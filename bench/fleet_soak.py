@@ -43,9 +43,7 @@ def main() -> None:
     ap.add_argument("--track", default="testbed", help="map: testbed, ring or a track file (default testbed)")
     ap.add_argument("--out", type=Path, default=Path("out/soak"))
     ap.add_argument("--json", type=Path)
-    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", dest="settings",
-                    help="a config setting of every car (marlcc-hil fleet --set; repeatable), e.g. "
-                         "safety.beam_lag_max_s=0")
+    fleet_runs.add_set_argument(ap)
     args = ap.parse_args()
     speed = None if args.target_speed == "runtime" else float(args.target_speed)
     rows = []

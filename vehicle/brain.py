@@ -286,7 +286,7 @@ class CarBrain:
             self.written = self.applied.copy()
         elif mon.time_s - mon.last_actuator_ok_s > lim.actuator_timeout_s:
             self.written = np.array([0.0, self.written[1]])  # the Maestro's timeout: throttle home, steering held
-        if self.power_cut.cut and self.cfg.devices.relay:  # the ESC has no power: the car rolls to a stop
+        if self.unpowered_for_s() >= 0.0:  # the ESC has no power: the car rolls to a stop
             self.written = np.array([0.0, self.written[1]])
         self.applied = self.written
         s_before, v_before = float(est.mean[0]), float(est.mean[3])
